@@ -53,7 +53,7 @@ def decoder_quality(work: Path, exporter: str, modes: list[str], past: int = 300
     import numpy as np
     import onnxruntime as ort
 
-    from edge.bundle import Bundle
+    from edge.inference.bundle import Bundle
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1

@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from edge.actions import DEFAULT_VOCABULARY
-from edge.grammar import ActionLimits, OutputGrammar
+from edge.inference.grammar import ActionLimits, OutputGrammar
 
 QWEN_VOCAB = 151_936  # Qwen2.5-VL's embedding rows; the action tokens are appended after
 QWEN_IDS = {"(": 7, ",": 11, ")": 8, **{str(d): 15 + d for d in range(10)}, "<|endoftext|>": 151643,

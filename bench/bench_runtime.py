@@ -1,8 +1,8 @@
 """Runtime benchmark (issue 5): one decision, same image and instruction, three ways, 1 and 2 threads.
 
     (a) transformers eager fp32 `generate()` with the output grammar as a logits processor
-    (b) edge.runtime on the fp32 bundle
-    (c) edge.runtime on the int8 bundle
+    (b) edge.inference.runtime on the fp32 bundle
+    (c) edge.inference.runtime on the int8 bundle
 
 Prints, side by side: end-to-end decision latency (median of --repeats after one warm-up) and peak RSS
 (each configuration runs in its own process: its VmHWM), the ratios a/c and b/c, decoder calls per
@@ -63,7 +63,7 @@ def child_transformers(work: Path, threads: int, repeats: int) -> dict:
     from transformers import LogitsProcessor, LogitsProcessorList
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
-    from edge.bundle import Bundle
+    from edge.inference.bundle import Bundle
     from export.onnx_export import load_checkpoint
     from export.verify import make_grammar
 
@@ -111,7 +111,7 @@ def child_transformers(work: Path, threads: int, repeats: int) -> dict:
 
 
 def child_runtime(bundle_dir: Path, threads: int, repeats: int, spin: bool = True) -> dict:
-    from edge.runtime import Runtime
+    from edge.inference.runtime import Runtime
 
     rt = Runtime.load(bundle_dir, threads=threads, spin=spin)
     frame = frame_bgr()
@@ -230,7 +230,7 @@ def main() -> None:
             print(f"  running {kind} with {threads} thread(s) ...", flush=True)
             results[kind, threads] = run_child(kind, work, threads, args.repeats, spin=not args.no_spin)
 
-    from edge.bundle import Bundle
+    from edge.inference.bundle import Bundle
 
     bw = {t: results["int8", t]["bandwidth_gbs"] for t in thread_counts}
     bound_ms = {t: weight_bytes / (bw[t] * 1e9) * 1e3 for t in thread_counts}

@@ -81,7 +81,7 @@ def build(model_dir: str, out: str, quantize: str, image_size: str, opset: int, 
 def verify(model_dir: str, bundle_dir: str, n_prompts: int, steps: int, max_diff: float,
            min_agreement: float, threads: int) -> None:
     """Compare a bundle with transformers on synthetic prompts; exit 1 when a threshold fails."""
-    from edge.bundle import BundleError
+    from edge.inference.bundle import BundleError
     from export.onnx_export import ExportError
     from export.verify import verify_bundle
 

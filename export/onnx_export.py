@@ -39,8 +39,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from edge import bundle as fmt
 from edge.actions import DEFAULT_VOCABULARY, ActionVocabulary
+from edge.inference import bundle as fmt
 
 DEFAULT_IMAGE_SIZE = (448, 336)  # width, height in pixels: 4:3 like most PTZ cameras, 192 image tokens
 DEFAULT_OPSET = 17

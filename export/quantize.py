@@ -4,8 +4,8 @@ int8 bundles (docs/bundle.md):
 - decoder.onnx: `onnxruntime.quantization.quantize_dynamic`, weights QInt8 for MatMul (every linear
   layer: q/k/v/o projections and the MLP), per output channel; activations are quantized on the fly.
 - embed.onnx: the embedding table's Gather, QInt8 (a 7B table is 2 GB in fp32, read a row at a time).
-- lm_head.int8.npy + lm_head.scale.npy: symmetric per-row int8 (`edge.bundle.quantize_rows_int8`), so
-  the runtime dequantizes only the rows the grammar allows.
+- lm_head.int8.npy + lm_head.scale.npy: symmetric per-row int8
+  (`edge.inference.bundle.quantize_rows_int8`), so the runtime dequantizes only the rows the grammar allows.
 - vision.onnx stays fp32: it runs once per decision on a few hundred patches. MatMul int8 on the tiny
   model moved the image features by 1.1% of their peak, and its effect on a real model's bbox is not
   measured, so it is not "measured harmless".
@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from edge import bundle as fmt
+from edge.inference import bundle as fmt
 
 DECODER_OPS = ("MatMul",)
 EMBED_OPS = ("Gather",)

@@ -19,7 +19,7 @@ import json
 from pathlib import Path
 
 from edge.actions import DEFAULT_VOCABULARY, ActionVocabulary
-from edge.preprocess import CLIP_MEAN, CLIP_STD, ImageSettings
+from edge.inference.preprocess import CLIP_MEAN, CLIP_STD, ImageSettings
 
 # Qwen2.5-VL's special tokens, in Qwen's id order (they follow the BPE vocabulary there too).
 QWEN_SPECIAL_TOKENS: tuple[str, ...] = (
@@ -27,7 +27,8 @@ QWEN_SPECIAL_TOKENS: tuple[str, ...] = (
     "<|box_start|>", "<|box_end|>", "<|quad_start|>", "<|quad_end|>", "<|vision_start|>",
     "<|vision_end|>", "<|vision_pad|>", "<|image_pad|>", "<|video_pad|>",
 )
-# The image settings of Qwen2.5-VL's preprocessor_config.json (OpenAI CLIP mean/std): edge.preprocess's.
+# The image settings of Qwen2.5-VL's preprocessor_config.json (OpenAI CLIP mean/std), as in
+# edge.inference.preprocess.
 QWEN_IMAGE_MEAN, QWEN_IMAGE_STD = CLIP_MEAN, CLIP_STD
 QWEN_MIN_PIXELS = ImageSettings.min_pixels
 QWEN_MAX_PIXELS = ImageSettings.max_pixels

@@ -5,12 +5,12 @@ For each synthetic prompt (a generated image at the bundle's model input size + 
   tower and through vision.onnx -> max abs difference of the image features;
 - embed: the prompt ids through both embeddings;
 - prefill: the whole prompt through the PyTorch model (which computes its own 3-D rope positions) and
-  through decoder.onnx with edge.preprocess's positions -> last hidden state and every present;
+  through decoder.onnx with edge.inference.preprocess's positions -> last hidden state and every present;
 - decode: `steps` greedy steps, PyTorch's cache against the bundle's presents, hidden state per step;
 - greedy tokens: `model.generate(do_sample=False)` against the bundle's greedy loop (full lm_head);
-- grammar: the bbox + action decoded under edge.grammar's constraints by PyTorch (fp32, generate()
-  with the grammar mask) and by the device's own path, `edge.runtime.Runtime.decide` on the BGR
-  frame (a minimal loop here, `ort_greedy`, if edge.runtime is absent).
+- grammar: the bbox + action decoded under edge.inference.grammar's constraints by PyTorch (fp32, generate()
+  with the grammar mask) and by the device's own path, `edge.inference.runtime.Runtime.decide` on the BGR
+  frame (a minimal loop here, `ort_greedy`, if edge.inference.runtime is absent).
 
 `verify_bundle` returns a VerifyReport; `eyevla-export verify` prints it and exits non-zero when fp32
 parity is worse than `max_diff`, fp32 greedy tokens differ, or the bbox + action agreement is below
@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from edge import bundle as fmt
+from edge.inference import bundle as fmt
 
 INSTRUCTIONS = (
     "What is the brand of the pen?", "Read the label on the bottle.", "Look at the red cup.",
@@ -104,7 +104,7 @@ class Prompt:
     input_ids: np.ndarray  # int64 [seq]
     pixel_values: np.ndarray  # float32 [n_patches, patch_dim]
     grid_thw: tuple[int, int, int]
-    positions: np.ndarray  # int64 [3, seq] (edge.preprocess)
+    positions: np.ndarray  # int64 [3, seq] (edge.inference.preprocess)
     rope_delta: int
 
 
@@ -112,7 +112,7 @@ def make_prompt(bundle: fmt.Bundle, tokenizer, image_rgb: np.ndarray, instructio
     """Reference pixel_values from transformers' PIL image processor; ids and positions from edge."""
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
-    from edge.preprocess import rope_position_ids
+    from edge.inference.preprocess import rope_position_ids
 
     s = bundle.preprocess
     pixels = s.width * s.height
@@ -145,7 +145,7 @@ def _next_positions(prompt: Prompt, start: int, k: int) -> np.ndarray:
 
 
 def ort_greedy(ort_model: OrtBundle, prompt: Prompt, steps: int, grammar=None) -> list[int]:
-    """Greedy tokens from the bundle: full-vocabulary argmax, or under `grammar` (edge.grammar) with
+    """Greedy tokens from the bundle: full-vocabulary argmax, or under `grammar` (edge.inference.grammar) with
     logits only for the allowed rows and forced runs appended several tokens per decoder call."""
     pad = ort_model.bundle.prompt.token_ids["image_pad"]
     eos = set(ort_model.text.eos_token_ids)
@@ -187,7 +187,7 @@ def _torch_inputs(model, prompt: Prompt) -> dict[str, Any]:
 
 
 def torch_greedy(model, prompt: Prompt, steps: int, grammar=None) -> list[int]:
-    """`model.generate(do_sample=False)` tokens (with an edge.grammar mask as a logits processor)."""
+    """`model.generate(do_sample=False)` tokens (edge.inference.grammar's mask as logits processor)."""
     import torch
     from transformers import LogitsProcessor, LogitsProcessorList
 
@@ -286,10 +286,10 @@ def _agreement(a: list[int], b: list[int]) -> int:
 
 
 def make_grammar(bundle: fmt.Bundle):
-    """edge.grammar's OutputGrammar for this bundle's tokenizer, vocabulary and model input size."""
+    """edge.inference.grammar's OutputGrammar for this bundle's tokenizer, vocabulary and model input size."""
     from tokenizers import Tokenizer
 
-    from edge.grammar import OutputGrammar, corner_separator_tokens
+    from edge.inference.grammar import OutputGrammar, corner_separator_tokens
 
     tokenizer = Tokenizer.from_file(str(bundle.tokenizer_path))
     vocab = tokenizer.get_vocab(with_added_tokens=True)
@@ -329,7 +329,7 @@ def verify_bundle(model_dir: str | Path, bundle_dir: str | Path, *, n_prompts: i
         same_tokens += _agreement(ref, got)
         total_tokens += len(ref)
         ref_g = _parse_or_none(grammar, torch_greedy(model, prompt, GRAMMAR_MAX_TOKENS, grammar))
-        if device is not None:  # the device's own path: edge.runtime from the BGR frame
+        if device is not None:  # the device's own path: edge.inference.runtime from the BGR frame
             decision = device.decide(image[:, :, ::-1].copy(), instruction)
             got_g = (tuple(decision.bbox_model), decision.model_action)
         else:
@@ -338,7 +338,8 @@ def verify_bundle(model_dir: str | Path, bundle_dir: str | Path, *, n_prompts: i
     report.greedy_prompt_agreement = same_prompts / n_prompts
     report.greedy_token_agreement = same_tokens / max(total_tokens, 1)
     report.grammar_agreement = same_grammar / n_prompts
-    report.grammar_path = "edge.runtime.Runtime.decide" if device is not None else "export.verify.ort_greedy"
+    device_path = "edge.inference.runtime.Runtime.decide"
+    report.grammar_path = device_path if device is not None else "export.verify.ort_greedy"
     if report.grammar_agreement < min_agreement:
         report.failures.append(f"bbox + action agreement {report.grammar_agreement:.1%} "
                                f"< {min_agreement:.0%}")
@@ -353,9 +354,9 @@ def verify_bundle(model_dir: str | Path, bundle_dir: str | Path, *, n_prompts: i
 
 
 def _device_decoder(bundle_dir, threads: int):
-    """edge.runtime's Runtime on this bundle (the decode loop the device runs), or None without it."""
+    """The device's Runtime (edge.inference.runtime) on this bundle, or None without it."""
     try:
-        from edge.runtime import Runtime
+        from edge.inference.runtime import Runtime
     except ImportError:
         return None
     return Runtime.load(bundle_dir, threads=threads)

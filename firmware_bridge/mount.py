@@ -2,7 +2,7 @@
 
 Mount coordinates: pan degrees (positive right, as seen from the camera), tilt degrees (positive up),
 zoom in raw zoom units (larger is narrower). Backends convert to their firmware's units in one place
-each (GRBL: `firmware_bridge.grbl.AxisMap`).
+each (GRBL: `firmware_bridge.grbl.axes.AxisMap`).
 
 Safety lives here, in the base class, so every backend gets the same checks:
 - a target outside the soft limits raises `LimitError` (axis, requested, allowed range) before any
@@ -12,7 +12,7 @@ Safety lives here, in the base class, so every backend gets the same checks:
 
 Backends implement `_home_axes`, `_move_to_checked`, `wait_idle`, `position`, `status`, `stop` and
 `close`, and keep `self._homed` current; `probe_travel_end` (calibration's limit-switch probe) is
-optional. Open a mount with `open_mount(url, bridge=...)`.
+optional. Open a mount with `open_mount(url, bridge=...)` (`firmware_bridge.connect`).
 """
 
 from __future__ import annotations
@@ -57,7 +57,6 @@ __all__ = [
     "NotHomedError",
     "Pose",
     "SoftLimits",
-    "open_mount",
 ]
 
 AXES: tuple[str, ...] = ("pan", "tilt", "zoom")
@@ -449,23 +448,3 @@ class Mount(abc.ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def open_mount(url: str, bridge: str = "grbl", limits: SoftLimits | None = None, **opts: Any) -> Mount:
-    """Open a mount by port URL.
-
-    url: a device path (`/dev/ttyUSB0`, `/dev/serial/by-id/...`), a pseudo-terminal path, any
-    pyserial URL, or `sim://` (GRBL bridge only: an in-process mock firmware on a pty; its query
-    string sets mock options, e.g. `sim://?rate=60000&accel=20000`; the mount's `.simulator` is the
-    mock). bridge: "grbl" or "modbus" (Modbus URLs are defined by `firmware_bridge.modbus`).
-    opts: backend options (e.g. baudrate, timeouts); unknown ones raise MountConfigError.
-    """
-    if bridge == "grbl":
-        from firmware_bridge.grbl import GrblMount
-
-        return GrblMount.open(url, limits=limits, **opts)
-    if bridge == "modbus":
-        from firmware_bridge.modbus import open_modbus_mount
-
-        return open_modbus_mount(url, limits=limits, **opts)
-    raise MountConfigError(f"unknown bridge {bridge!r}: use 'grbl' or 'modbus'")

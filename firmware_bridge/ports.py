@@ -1,6 +1,6 @@
 """Finding serial ports: what is plugged in, with stable `/dev/serial/by-id/...` names.
 
-Used by `eyevla-edge find-port`. Opening a port by URL is `open_mount(url)` (see mount.py).
+Used by `eyevla-edge find-port`. Opening a port by URL is `open_mount(url)` (see connect.py).
 """
 
 from __future__ import annotations

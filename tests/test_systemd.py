@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from edge.config import load_config
+from edge.daemon.config import load_config
 
 SYSTEMD = Path(__file__).resolve().parent.parent / "systemd"
 UNIT = SYSTEMD / "eyevla-edge.service"

@@ -1,0 +1,149 @@
+"""Stage 3, the zoom curve: per zoom step the scale change and its fixed point (the optical centre)
+from SIFT features, chained into a monotone magnification table m(zoom units).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from edge.calibration.fov import STILL_PX
+from edge.calibration.measure import (
+    MeasurementError,
+    fit_monotone_table,
+    image_difference,
+    require_texture,
+    similarity_between,
+)
+from edge.calibration.stage import (
+    CalibrationError,
+    Context,
+    ZoomCurve,
+    retrying,
+)
+
+
+# ---------------------------------------------------------------------------------- 3. zoom curve
+def measure_zoom_curve(ctx: Context, start: tuple[float, float]) -> ZoomCurve:
+    """Stage 3: chain the scale changes of zoom steps into m(z); the steps' fixed points give the centre.
+
+    Steps adapt so each changes the scale by about `zoom_step_scale` (SIFT matches well up to ~1.5x).
+    """
+    s = ctx.settings
+    zlim = ctx.mount.limits.zoom
+    z_end = min(zlim.max, s.zoom_max_units) if s.zoom_max_units is not None else zlim.max
+    z = zlim.min
+    ctx.move_to(start[0], start[1], z)
+    prev = ctx.frame()
+    require_texture(prev)
+    samples: list[dict[str, float]] = [
+        {"zoom_units": float(z), "magnification": 1.0, "step_scale": 1.0, "residual_px": 0.0}
+    ]
+    centres, weights = [], []
+    m, step, rel_var = 1.0, s.zoom_first_step_units, 0.0
+    worst = 0.0
+    while z < z_end - 1e-6:
+        z_next = min(z + step, z_end)
+        ctx.move_to(zoom=z_next)
+
+        def one(before: np.ndarray = prev, z_next: float = z_next, z_prev: float = z):
+            after = ctx.frame()
+            if image_difference(before, after) < s.min_change:
+                raise CalibrationError(
+                    f"zoom axis does not change the picture (zoom {z_next:g} units looks like the "
+                    f"previous step): check the zoom motor and its coupling to the lens"
+                    f"{_lens_end_hint(z_prev)}"
+                )
+            sim = similarity_between(before, after)
+            if abs(sim.scale - 1.0) < 0.002 and abs(sim.tx_px) < STILL_PX and abs(sim.ty_px) < STILL_PX:
+                raise CalibrationError(
+                    f"zoom axis does not change the picture (scale {sim.scale:.4f} from the previous step to "
+                    f"zoom {z_next:g} units): check the zoom motor and its coupling to the lens"
+                    f"{_lens_end_hint(z_prev)}"
+                )
+            if sim.residual_px > s.max_zoom_residual_px:
+                raise MeasurementError(
+                    f"zoom step to {z_next:g} units: residual {sim.residual_px:.2f} px exceeds "
+                    f"{s.max_zoom_residual_px} px"
+                )
+            return after, sim
+
+        after, sim = retrying(f"zoom step to {z_next:g} units", s.retries + 1, ctx.progress, one)
+        if sim.scale <= 1.0:
+            raise CalibrationError(
+                f"zoom step to {z_next:g} units made the image smaller (scale {sim.scale:.4f}): larger "
+                f"zoom units must zoom in; flip the zoom axis's direction setting in the firmware"
+            )
+        m *= sim.scale
+        rel_var += (sim.scale_sigma / sim.scale) ** 2  # chained steps: relative errors add in quadrature
+        worst = max(worst, sim.residual_px)
+        samples.append(
+            {
+                "zoom_units": float(z_next),
+                "magnification": m,
+                "step_scale": sim.scale,
+                "residual_px": sim.residual_px,
+            }
+        )
+        if sim.fixed_point_px is not None:
+            centres.append(sim.fixed_point_px)
+            weights.append((sim.scale - 1.0) ** 2)  # a larger step locates the fixed point better
+        ctx.progress(
+            f"  zoom {z_next:g}: step scale {sim.scale:.4f}, m = {m:.3f}, residual {sim.residual_px:.2f} px"
+        )
+        # Next step: aim for a scale change of zoom_step_scale, assuming m is locally linear in z.
+        step = float(
+            np.clip((z_next - z) * math.log(s.zoom_step_scale) / max(math.log(sim.scale), 1e-3), 5.0, 400.0)
+        )
+        z, prev = z_next, after
+    if len(samples) < 3:
+        raise CalibrationError(
+            f"zoom travel [{zlim.min:g}, {z_end:g}] units gave only {len(samples) - 1} zoom step(s); "
+            f"need at least 2: check the zoom soft limit or --zoom-max"
+        )
+    if not centres:
+        raise CalibrationError("zoom: no zoom step changed the scale enough to locate the optical centre")
+    w = np.asarray(weights)
+    c = np.asarray(centres)
+    centre = (c * w[:, None]).sum(0) / w.sum()
+    spread = float(np.sqrt((w * ((c - centre) ** 2).sum(1)).sum() / w.sum()))
+    # The lowest reachable zoom sits a margin above zoom 0 (the end switch); m(0) = 1 by definition,
+    # so extend the first step's slope down to 0 and measure everything relative to that.
+    z0, z1, m1 = samples[0]["zoom_units"], samples[1]["zoom_units"], samples[1]["magnification"]
+    m_at_0 = 1.0 - (m1 - 1.0) / (z1 - z0) * z0
+    if not 0.5 < m_at_0 <= 1.0:
+        raise CalibrationError(
+            f"zoom: extrapolating the first step down to zoom 0 gives m = {m_at_0:.3f} relative to "
+            f"zoom {z0:g}; the zoom soft limit starts too far from zoom 0: lower the zoom margin"
+        )
+    for sample in samples:
+        sample["magnification"] /= m_at_0
+    fitted = fit_monotone_table([x["zoom_units"] for x in samples], [x["magnification"] for x in samples])
+    for sample, (_, fm) in zip(samples, fitted, strict=True):
+        sample["fitted"] = fm
+    table = _strict_table(fitted)
+    centre_px = (float(centre[0]), float(centre[1]))
+    return ZoomCurve(table, tuple(samples), centre_px, spread, worst, 1.0 / m_at_0, math.sqrt(rel_var))
+
+
+def _lens_end_hint(z_last_units: float) -> str:
+    if z_last_units <= 0:
+        return ""
+    return f"; if the lens ends near zoom {z_last_units:g} units, pass --zoom-max at or below its end"
+
+
+def _strict_table(rows: Sequence[tuple[float, float]]) -> tuple[tuple[float, float], ...]:
+    """Make a monotone table strictly increasing from (0, 1): pooled (equal) rows keep the first one."""
+    out: list[tuple[float, float]] = [(0.0, 1.0)]
+    for z, m in rows:
+        if z <= 0.0:
+            continue
+        if z > out[-1][0] and m > out[-1][1]:
+            out.append((float(z), float(m)))
+    if len(out) < 2:
+        raise CalibrationError(
+            "zoom: the measured magnification never rose above 1; the zoom does not zoom in"
+        )
+    return tuple(out)

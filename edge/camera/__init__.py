@@ -1,0 +1,1 @@
+"""Real cameras: OpenCV capture and still images (`capture`), and the opener of camera specs (`open`)."""

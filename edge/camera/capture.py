@@ -1,0 +1,207 @@
+"""Real frame sources: an OpenCV capture (device, file, URL, GStreamer pipeline) and a still image file.
+
+The OpenCV source reads on a background thread that keeps only the latest frame (behind a lock and a
+condition), so a decision never gets a stale buffered frame. After `max_failures` consecutive failed
+reads the source is marked lost: `read_latest` raises `CameraLost` until a reconnect (retried every
+`reconnect_interval_s`) brings frames back.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+
+from edge.frames import DEFAULT_TIMEOUT_S, CameraError, CameraLost, CameraTimeout, Frame, FrameSource
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
+
+
+# ---------------------------------------------------------------------------------- still image
+class ImageFileSource(FrameSource):
+    """A still frame from an image file; every read returns it with a fresh timestamp."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.name = f"image file {self.path}"
+        if not self.path.is_file():
+            raise CameraError(f"{self.name} does not exist; give the path of a PNG or JPEG image")
+        image = cv2.imread(str(self.path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise CameraError(f"{self.name} could not be decoded (corrupt, empty or not an image); "
+                              f"re-save it as PNG or JPEG")
+        self.image = image
+        self._seq = 0
+
+    def read_latest(self, max_age_ms: float | None = None, timeout_s: float = DEFAULT_TIMEOUT_S) -> Frame:
+        self._seq += 1
+        return Frame(self.image, time.monotonic(), self._seq)
+
+
+# ---------------------------------------------------------------------------------- OpenCV capture
+def _describe(source: int | str) -> str:
+    return f"camera index {source}" if isinstance(source, int) else f"camera {source!r}"
+
+
+def _open_fix(source: int | str) -> str:
+    if isinstance(source, int) or str(source).startswith("/dev/"):
+        return ("check it is plugged in and that this user may read it (group 'video'); "
+                "list devices with `v4l2-ctl --list-devices`")
+    if " ! " in str(source):
+        return "check the GStreamer pipeline ends in appsink and that OpenCV was built with GStreamer"
+    if "://" in str(source):
+        return "check the URL, the network and the credentials"
+    return "check the path exists and is a video OpenCV can decode"
+
+
+class OpenCVCamera(FrameSource):
+    """An OpenCV `VideoCapture` read on a background thread that keeps only the latest frame.
+
+    `source`: device index, device path, video file, RTSP/HTTP URL or GStreamer pipeline. `width`,
+    `height`, `fps`, `fourcc` are requested from the device (it may pick others; see `frame_size`).
+    A video file is paced at its own frame rate when `pace` is true (default for files) and does not
+    loop: at its end the reads fail like an unplugged camera's. `max_failures` consecutive failed reads
+    mark the source lost; it then reopens every `reconnect_interval_s` until frames come back.
+    `backend`: a cv2.CAP_* API preference (default: GStreamer for pipelines, else automatic).
+    """
+
+    def __init__(self, source: int | str, *, width: int | None = None, height: int | None = None,
+                 fps: float | None = None, fourcc: str | None = None, max_failures: int = 10,
+                 reconnect_interval_s: float = 1.0, pace: bool | None = None, backend: int | None = None):
+        if max_failures < 1:
+            raise ValueError(f"max_failures = {max_failures} must be >= 1")
+        if reconnect_interval_s <= 0:
+            raise ValueError(f"reconnect_interval_s = {reconnect_interval_s} must be > 0")
+        if fourcc is not None and len(fourcc) != 4:
+            raise ValueError(f"fourcc {fourcc!r} must be 4 characters, e.g. 'MJPG' or 'YUYV'")
+        self.source = source
+        self.name = _describe(source)
+        self.settings = {"width": width, "height": height, "fps": fps, "fourcc": fourcc}
+        self.max_failures = max_failures
+        self.reconnect_interval_s = reconnect_interval_s
+        self._is_file = isinstance(source, str) and Path(source).is_file()
+        self.pace = self._is_file if pace is None else pace
+        if backend is None:  # a pipeline string needs the GStreamer backend; anything else: auto
+            backend = cv2.CAP_GSTREAMER if isinstance(source, str) and " ! " in source else cv2.CAP_ANY
+        self.backend = backend
+        self._cond = threading.Condition()
+        self._latest: Frame | None = None
+        self._error: CameraError | None = None
+        self._seq = 0
+        self._stop = threading.Event()
+        self.reconnects = 0
+        self._cap = self._open()
+        if self._cap is None:
+            raise CameraError(f"could not open {self.name}: {_open_fix(source)}")
+        self._thread = threading.Thread(target=self._run, name=f"camera-reader {self.name}", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ device handling
+    def _open(self) -> Any:
+        cap = cv2.VideoCapture(self.source, self.backend)
+        if not cap.isOpened():
+            cap.release()
+            return None
+        w, h, fps, fourcc = (self.settings[k] for k in ("width", "height", "fps", "fourcc"))
+        if fourcc:
+            cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
+        if w:
+            cap.set(cv2.CAP_PROP_FRAME_WIDTH, w)
+        if h:
+            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, h)
+        if fps:
+            cap.set(cv2.CAP_PROP_FPS, fps)
+        self._size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        file_fps = cap.get(cv2.CAP_PROP_FPS)
+        self._period_s = 1.0 / file_fps if file_fps and 0 < file_fps < 1000 else 1.0 / 30.0
+        return cap
+
+    def _run(self) -> None:
+        try:
+            self._read_loop()
+        except Exception as exc:  # a crash must surface at the reader, not as silent timeouts
+            with self._cond:
+                self._error = CameraError(f"{self.name}: the reader thread failed ({type(exc).__name__}: "
+                                          f"{exc}); close and reopen the camera")
+                self._cond.notify_all()
+        finally:
+            if self._cap is not None:
+                self._cap.release()
+                self._cap = None
+
+    def _read_loop(self) -> None:
+        """The reader thread: read, keep the newest frame, count failures, reconnect. No other logic."""
+        failures = 0
+        next_due = time.monotonic()
+        while not self._stop.is_set():
+            if self._cap is None:
+                if self._stop.wait(self.reconnect_interval_s):
+                    break
+                self._cap = self._open()
+                if self._cap is not None:
+                    self.reconnects += 1
+                    failures = 0
+                continue
+            ok, image = self._cap.read()
+            if ok and image is not None and image.size:
+                failures = 0
+                with self._cond:
+                    self._seq += 1
+                    self._latest = Frame(image, time.monotonic(), self._seq)
+                    self._error = None
+                    self._cond.notify_all()
+                if self.pace:  # play a file at its frame rate, not as fast as it decodes
+                    next_due = max(next_due + self._period_s, time.monotonic() - self._period_s)
+                    self._stop.wait(max(0.0, next_due - time.monotonic()))
+                continue
+            failures += 1
+            if failures >= self.max_failures:
+                with self._cond:
+                    self._error = CameraLost(
+                        f"{self.name}: {failures} consecutive reads failed; the camera is lost (retrying "
+                        f"every {self.reconnect_interval_s:g} s): {_open_fix(self.source)}")
+                    self._cond.notify_all()
+                self._cap.release()
+                self._cap = None
+            else:
+                self._stop.wait(0.01)
+
+    # ------------------------------------------------------------------ API
+    @property
+    def frame_size(self) -> tuple[int, int]:
+        """(width, height) pixels the device delivers (what it granted, not what was asked)."""
+        return self._size
+
+    @property
+    def lost(self) -> bool:
+        """True while the source is marked lost (too many failed reads, not reconnected yet)."""
+        with self._cond:
+            return self._error is not None
+
+    def read_latest(self, max_age_ms: float | None = None, timeout_s: float = DEFAULT_TIMEOUT_S) -> Frame:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                if self._stop.is_set():
+                    raise CameraError(f"{self.name} is closed; open it again")
+                if self._error is not None:
+                    raise CameraLost(str(self._error))
+                frame = self._latest
+                if frame is not None and (max_age_ms is None or frame.age_ms <= max_age_ms):
+                    return frame
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    what = "no frame" if max_age_ms is None else f"no frame newer than {max_age_ms:g} ms"
+                    raise CameraTimeout(f"{self.name}: {what} within {timeout_s:g} s; "
+                                        f"is the camera streaming? {_open_fix(self.source)}")
+                self._cond.wait(remaining)
+
+    def close(self) -> None:
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)

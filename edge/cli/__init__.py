@@ -1,0 +1,1 @@
+"""The `eyevla-edge` command line: the click group in `main`, one module per family of commands."""

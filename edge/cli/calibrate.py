@@ -1,0 +1,358 @@
+"""`eyevla-edge calibrate`: factory calibration of one unit (mount travel, lens, backlash) into its
+calibration file, with the summary table and the `--plot` PNG (zoom curve and residuals, drawn with
+OpenCV). `--probe-switches` (opt-in) measures the pan/tilt travel at the limit switches. The stages
+live in `edge.calibration.run`, the file format in `edge.calibration.file`. Heavy modules (numpy, OpenCV) are
+imported inside the functions so `eyevla-edge --help` stays fast."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import click
+
+
+def _parse_steps(value: str) -> list[str]:
+    from edge.calibration.stage import STAGES
+
+    steps = [s.strip() for s in value.split(",") if s.strip()]
+    bad = [s for s in steps if s not in STAGES]
+    if bad or not steps:
+        raise click.BadParameter(f"unknown stage(s) {bad or [value]}: use a comma list of {','.join(STAGES)}")
+    return steps
+
+
+@click.command("calibrate")
+@click.option(
+    "--port", required=True, help="Mount port: /dev/ttyUSB0, a pty path, or sim:// (mock firmware)."
+)
+@click.option(
+    "--camera",
+    "camera_spec",
+    required=True,
+    help="Camera on the mount: device index/path, URL, or sim:... (virtual PTZ camera).",
+)
+@click.option(
+    "--bridge",
+    type=click.Choice(["grbl", "modbus"]),
+    default="grbl",
+    show_default=True,
+    help="Firmware bridge.",
+)
+@click.option(
+    "--id",
+    "unit_id",
+    default=None,
+    help="Unit id stored in the file (default: the old file's, else unit-<hostname>).",
+)
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Calibration file (default: $STATE_DIRECTORY/calibration.json, else the user data dir).",
+)
+@click.option(
+    "--steps",
+    default="mount,fov,zoom,backlash,check",
+    show_default=True,
+    help="Stages to run; the others keep their values from the existing file.",
+)
+@click.option("--zoom-max", type=float, default=None, help="Highest zoom position to measure (zoom units).")
+@click.option(
+    "--margin",
+    type=float,
+    default=1.0,
+    show_default=True,
+    help="Soft limits sit this far inside the pan/tilt travel (degrees).",
+)
+@click.option(
+    "--settle",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Seconds to wait after each move before taking a frame (a real camera: about 0.3).",
+)
+@click.option(
+    "--plot",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Also draw the zoom curve and the residuals into this PNG.",
+)
+@click.option(
+    "--probe-switches",
+    is_flag=True,
+    help="Also measure the pan/tilt travel at the limit switches: drive each axis slowly into its far "
+    "switch (a hard-limit alarm, then homing again). Default: the travel from the firmware's settings.",
+)
+@click.option("--yes", "-y", is_flag=True, help="Do not ask before moving the mount (factory line).")
+def calibrate_command(
+    port: str,
+    camera_spec: str,
+    bridge: str,
+    unit_id: str | None,
+    out: str | None,
+    steps: str,
+    zoom_max: float | None,
+    margin: float,
+    settle: float,
+    plot: str | None,
+    probe_switches: bool,
+    yes: bool,
+) -> None:
+    """Measure the mount and lens of this unit and write its calibration file."""
+    from edge.calibration.file import CalibrationFileError, default_calibration_path, load_calibration
+    from edge.calibration.stage import Settings
+
+    stages = _parse_steps(steps)
+    path = Path(out) if out else default_calibration_path()
+    _check_writable(path)  # before the mount moves, not after minutes of measuring
+    previous = None
+    if path.exists():
+        try:
+            previous = load_calibration(path)
+        except CalibrationFileError as exc:
+            if set(stages) != {"mount", "fov", "zoom", "backlash", "check"}:
+                raise click.ClickException(
+                    f"{exc} (a partial --steps run needs a valid file to start from)"
+                ) from None
+            click.echo(f"warning: ignoring the unreadable old file ({exc})", err=True)
+    if previous is None and "mount" not in stages:
+        stages = ["mount", *stages]
+    unit = unit_id or (previous.unit_id if previous else f"unit-{socket.gethostname()}")
+    if margin < 0:
+        raise click.BadParameter(f"--margin {margin} must be >= 0 degrees", param_hint="--margin")
+    if zoom_max is not None and zoom_max <= 0:
+        raise click.BadParameter(f"--zoom-max {zoom_max} must be > 0 zoom units", param_hint="--zoom-max")
+    if settle < 0:
+        raise click.BadParameter(f"--settle {settle} must be >= 0 seconds", param_hint="--settle")
+
+    click.echo(
+        f"Calibrating unit {unit} on {port} ({bridge}) with camera {camera_spec}: stages {', '.join(stages)}."
+    )
+    click.echo(
+        "This homes every axis, then pans and tilts a few degrees either way, steps the zoom through its "
+        "range and re-aims once."
+    )
+    if probe_switches and "mount" in stages:
+        click.echo(
+            "With --probe-switches it first drives each pan/tilt axis slowly into its far limit switch "
+            "(the firmware raises a hard-limit alarm there), then homes again."
+        )
+    click.echo(f"The result goes to {path}" + (" (the old file is kept as .bak)." if path.exists() else "."))
+    if not yes:
+        click.confirm("Keep the area around the mount clear. Move the mount now?", abort=True)
+
+    settings = Settings(
+        margin_deg=margin, zoom_max_units=zoom_max, settle_s=settle, probe_switches=probe_switches
+    )
+    cal = _run(port, camera_spec, bridge, unit, stages, previous, settings)
+
+    from edge.calibration.file import save_calibration
+
+    try:
+        written = save_calibration(cal, path)
+    except CalibrationFileError as exc:
+        raise click.ClickException(str(exc)) from None
+    rows = [("quantity", "value", "residual", "unit"), *summary_rows(cal)]
+    widths = [max(len(r[i]) for r in rows) for i in range(4)]
+    click.echo("")
+    for i, row in enumerate(rows):
+        click.echo("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
+        if i == 0:
+            click.echo("  ".join("-" * w for w in widths))
+    click.echo(f"\nwrote {written}")
+    if plot:
+        import cv2
+
+        if not cv2.imwrite(str(plot), render_plot(cal)):
+            raise click.ClickException(f"could not write the plot {plot}: pass a writable .png path")
+        click.echo(f"plot: {plot}")
+
+
+def _check_writable(path: Path) -> None:
+    import os
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise click.ClickException(
+            f"cannot create the directory for {path} ({exc.strerror}): pass a writable --out"
+        ) from None
+    if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise click.ClickException(f"cannot write {path} (permission denied): pass a writable --out")
+
+
+def _run(port, camera_spec, bridge, unit, stages, previous, settings):
+    """Open the mount and camera, run the stages, and always stop and close both."""
+    from edge.calibration.run import calibrate
+    from edge.calibration.stage import CalibrationError
+    from firmware_bridge import MountError, open_mount
+
+    try:
+        mount = open_mount(port, bridge=bridge)
+    except (MountError, OSError) as exc:
+        raise click.ClickException(f"cannot open the mount on {port}: {exc}") from None
+    camera = None
+    try:
+        camera = _open_camera(camera_spec, mount)
+        return calibrate(
+            mount,
+            # a frame taken after the move (and the settle time), not one still buffered from before it
+            lambda: camera.read_fresh().image,
+            unit_id=unit,
+            bridge=bridge,
+            stages=stages,
+            previous=previous,
+            settings=settings,
+            progress=lambda msg: click.echo(msg, err=False),
+        )
+    except KeyboardInterrupt:
+        _stop(mount)
+        raise click.ClickException(
+            "calibration interrupted: nothing was written, the previous file is unchanged"
+        ) from None
+    except (CalibrationError, MountError, ValueError, RuntimeError) as exc:
+        _stop(mount)
+        raise click.ClickException(f"calibration failed, nothing was written: {exc}") from None
+    finally:
+        if camera is not None:
+            camera.close()
+        mount.close()
+
+
+def _open_camera(spec: str, mount):
+    """The camera; a virtual camera renders the pose the mount actually has.
+
+    With the in-process mock firmware (`sim://`) that is the simulator's physical pose (backlash
+    included); with real firmware, the position the firmware reports.
+    """
+    from edge.camera.open import open_camera
+
+    pose_source = None
+    if spec.startswith("sim:"):
+        sim = getattr(mount, "simulator", None)
+        physical = getattr(sim, "physical_pose", None) if sim is not None else None
+        pose_source = physical if callable(physical) else (lambda: mount.position().as_tuple())
+    try:
+        return open_camera(spec, pose_source=pose_source)
+    except (ValueError, RuntimeError, OSError) as exc:
+        raise click.ClickException(f"cannot open the camera {spec!r}: {exc}") from None
+
+
+def _stop(mount) -> None:
+    """Stop motion after a failure; the link may already be gone (close() follows anyway)."""
+    from firmware_bridge import MountError
+
+    try:
+        mount.stop()
+    except (MountError, OSError) as exc:
+        click.echo(f"warning: could not stop the mount cleanly ({exc})", err=True)
+
+
+# ---------------------------------------------------------------------------------- reporting
+def summary_rows(cal) -> list[tuple[str, str, str, str]]:
+    """(quantity, value, residual, unit) rows for the summary table."""
+
+    def fmt(x: float, digits: int) -> str:
+        return f"{(0.0 if abs(x) < 1e-6 else x):.{digits}g}"  # fit noise of 1e-10 reads as 0
+
+    rows = [(name, fmt(m.value, 4), fmt(m.residual, 3), m.unit) for name, m in cal.measurements.items()]
+    for axis, lim in cal.soft_limits.items():
+        unit = "units" if axis == "zoom" else "deg"
+        rows.append((f"soft_limits.{axis}", f"[{lim['min']:g}, {lim['max']:g}]", "", unit))
+    if "centring_error_px" in cal.check:
+        rows.append(
+            (
+                "check.centring_error_px",
+                f"{cal.check['centring_error_px']:.2f}",
+                "",
+                f"px (limit {cal.check.get('limit_px', 0):.1f})",
+            )
+        )
+    return rows
+
+
+def render_plot(cal, width: int = 1000, height: int = 420):
+    """A BGR image: the zoom curve (measured points and fitted table) and the residuals, drawn with OpenCV."""
+    import numpy as np
+
+    img = np.full((height, width, 3), 255, np.uint8)
+    half = width // 2
+    _plot_panel(
+        img,
+        (0, 0, half, height),
+        "zoom curve: magnification vs zoom units",
+        [(s["zoom_units"], s["magnification"]) for s in cal.zoom_samples],
+        [tuple(r) for r in cal.camera.get("zoom_table", [])],
+    )
+    resid = [(i, float(s.get("residual_px", 0.0))) for i, s in enumerate(cal.zoom_samples)]
+    first = len(resid)  # the sweeps' bars follow the zoom steps' on the same axis
+    resid_sweep = [
+        (first + i, abs(float(s.get("residual_px", 0.0)))) for i, s in enumerate(cal.sweep_samples)
+    ]
+    _plot_panel(
+        img,
+        (half, 0, width - half, height),
+        "residuals px by measurement: zoom steps (red), pan/tilt sweeps (blue)",
+        resid,
+        [],
+        bars=True,
+        extra=resid_sweep,
+    )
+    return img
+
+
+def _plot_panel(img, rect, title, points, line, *, bars=False, extra=()):
+    import cv2
+    import numpy as np
+
+    x0, y0, w, h = rect
+    left, right, top, bottom = x0 + 60, x0 + w - 20, y0 + 40, y0 + h - 40
+    cv2.putText(img, title, (x0 + 10, y0 + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.rectangle(img, (left, top), (right, bottom), (0, 0, 0), 1)
+    allpts = list(points) + list(line) + list(extra)
+    if not allpts:
+        cv2.putText(img, "no data", (left + 10, top + 30), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 255), 1)
+        return
+    xs = [p[0] for p in allpts]
+    ys = [p[1] for p in allpts]
+    xmin, xmax = min(xs), max(xs) if max(xs) > min(xs) else min(xs) + 1
+    ymin, ymax = (
+        (0.0, max(ys) * 1.1 or 1.0) if bars else (min(ys), max(ys) if max(ys) > min(ys) else min(ys) + 1)
+    )
+
+    def to_px(x, y):
+        return (
+            int(left + (x - xmin) / (xmax - xmin) * (right - left)),
+            int(bottom - (y - ymin) / (ymax - ymin) * (bottom - top)),
+        )
+
+    for frac in (0.0, 0.5, 1.0):
+        yv = ymin + frac * (ymax - ymin)
+        xv = xmin + frac * (xmax - xmin)
+        _, py = to_px(xmin, yv)
+        px, _ = to_px(xv, ymin)
+        cv2.putText(
+            img, f"{yv:.3g}", (x0 + 5, py + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA
+        )
+        cv2.putText(
+            img,
+            f"{xv:.3g}",
+            (px - 10, bottom + 16),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.38,
+            (0, 0, 0),
+            1,
+            cv2.LINE_AA,
+        )
+    if line:
+        pts = np.array([to_px(x, y) for x, y in line], np.int32)
+        cv2.polylines(img, [pts], False, (200, 120, 0), 2, cv2.LINE_AA)
+    for x, y in points:
+        if bars:
+            cv2.line(img, to_px(x, ymin), to_px(x, y), (0, 0, 220), 5)
+        else:
+            cv2.circle(img, to_px(x, y), 4, (0, 0, 220), -1, cv2.LINE_AA)
+    for x, y in extra:
+        px, py = to_px(x, y)
+        cv2.line(img, (px + 4, to_px(x, ymin)[1]), (px + 4, py), (220, 80, 0), 3)

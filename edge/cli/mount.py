@@ -1,0 +1,243 @@
+"""Mount commands of `eyevla-edge`: find-port, home, jog, move, status, mock.
+
+Each takes `--port` (a device path, /dev/serial/by-id/..., a pty path, or `sim://` for the
+in-process mock firmware) and `--bridge grbl|modbus`. Errors are one line with the fix, exit 1.
+Nothing heavy is imported at module import time.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import click
+
+_port_option = click.option(
+    "--port",
+    envvar="EYEVLA_PORT",
+    required=True,
+    help="Mount port: /dev/ttyUSB0, /dev/serial/by-id/..., a pty path, or sim:// (mock firmware). "
+    "Env: EYEVLA_PORT.",
+)
+_bridge_option = click.option(
+    "--bridge", type=click.Choice(["grbl", "modbus"]), default="grbl", show_default=True,
+    help="Firmware protocol.",
+)  # fmt: skip
+_baud_option = click.option("--baud", type=int, default=None, help="Serial baud rate (GRBL default 115200).")
+_limits_option = click.option(
+    "--limits",
+    "limits_file",
+    type=click.Path(exists=True, dir_okay=False),
+    help="Soft limits: a calibration file (its `soft_limits`) or a JSON {axis: {min, max}}.",
+)
+
+
+def mount_options(func: Callable[..., Any]) -> Callable[..., Any]:
+    for option in (_limits_option, _baud_option, _bridge_option, _port_option):
+        func = option(func)
+    return func
+
+
+def load_soft_limits(path: str | None) -> Any:
+    """SoftLimits from a calibration file (key `soft_limits`) or a bare soft-limits JSON."""
+    from firmware_bridge import MountConfigError, SoftLimits
+
+    if path is None:
+        return None
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise click.ClickException(f"cannot read soft limits from {path}: {exc}") from None
+    if isinstance(data, dict) and "soft_limits" in data:
+        data = data["soft_limits"]
+    try:
+        return SoftLimits.from_dict(data)
+    except MountConfigError as exc:
+        raise click.ClickException(f"{path}: {exc}") from None
+
+
+def open_cli_mount(port: str, bridge: str, baud: int | None, limits_file: str | None) -> Any:
+    """open_mount for a CLI command; MountError becomes a one-line ClickException."""
+    from firmware_bridge import MountError, open_mount
+
+    opts: dict[str, Any] = {}
+    if baud is not None:
+        opts["baudrate"] = baud
+    try:
+        return open_mount(port, bridge=bridge, limits=load_soft_limits(limits_file), **opts)
+    except MountError as exc:
+        raise click.ClickException(str(exc)) from None
+
+
+def _run(
+    port: str, bridge: str, baud: int | None, limits_file: str | None, action: Callable[[Any], None]
+) -> None:
+    from firmware_bridge import MountError
+
+    mount = open_cli_mount(port, bridge, baud, limits_file)
+    try:
+        with mount:
+            action(mount)
+    except MountError as exc:
+        raise click.ClickException(str(exc)) from None
+
+
+def _pose_text(pose: Any) -> str:
+    return f"pan {pose.pan_deg:.3f} deg, tilt {pose.tilt_deg:.3f} deg, zoom {pose.zoom_units:.3f} units"
+
+
+@click.command("home")
+@mount_options
+@click.option("--timeout", type=float, default=120.0, show_default=True, help="Seconds for the cycle.")
+def home_command(port: str, bridge: str, baud: int | None, limits_file: str | None, timeout: float) -> None:
+    """Run the homing cycle on all axes and print the homed pose."""
+
+    def action(mount: Any) -> None:
+        click.echo(f"homed: {_pose_text(mount.home(timeout=timeout))}")
+
+    _run(port, bridge, baud, limits_file, action)
+
+
+def _move_command(name: str, relative: bool) -> click.Command:
+    what = "relative step" if relative else "absolute target"
+    summary = "Step the mount relative to where it is" if relative else "Move the mount to an absolute pose"
+
+    @click.command(name)
+    @mount_options
+    @click.option("--pan", type=float, default=None, help=f"Pan {what}, degrees (positive right).")
+    @click.option("--tilt", type=float, default=None, help=f"Tilt {what}, degrees (positive up).")
+    @click.option("--zoom", type=float, default=None, help=f"Zoom {what}, zoom units (larger is narrower).")
+    @click.option("--clamp", is_flag=True, help="Clamp to the soft limits instead of refusing (says so).")
+    @click.option("--home", "home_first", is_flag=True, help="Home first (a fresh connection is un-homed).")
+    @click.option("--timeout", type=float, default=60.0, show_default=True, help="Seconds for the move.")
+    def command(
+        port: str,
+        bridge: str,
+        baud: int | None,
+        limits_file: str | None,
+        pan: float | None,
+        tilt: float | None,
+        zoom: float | None,
+        clamp: bool,
+        home_first: bool,
+        timeout: float,
+    ) -> None:
+        if pan is None and tilt is None and zoom is None:
+            raise click.UsageError("give at least one of --pan, --tilt, --zoom")
+
+        def action(mount: Any) -> None:
+            if home_first:
+                mount.home()
+            if relative:
+                result = mount.move_by(pan or 0.0, tilt or 0.0, zoom or 0.0, clamp=clamp, timeout=timeout)
+            else:
+                result = mount.move_to(pan, tilt, zoom, clamp=clamp, timeout=timeout)
+            for note in result.clamped:
+                click.echo(f"note: {note}", err=True)
+            click.echo(f"at {_pose_text(result.pose)}")
+
+        _run(port, bridge, baud, limits_file, action)
+
+    command.help = f"{summary} within the soft limits (axes not given stay), then print the pose."
+    return command
+
+
+jog_command = _move_command("jog", relative=True)
+move_command = _move_command("move", relative=False)
+
+
+@click.command("status")
+@mount_options
+@click.option("--json", "as_json", is_flag=True, help="Print the status as JSON.")
+def status_command(port: str, bridge: str, baud: int | None, limits_file: str | None, as_json: bool) -> None:
+    """Print the mount's state, pose, homed axes, alarm and firmware identity."""
+
+    def action(mount: Any) -> None:
+        status = mount.status()
+        if as_json:
+            click.echo(json.dumps({**status.to_dict(), "limits": mount.limits.to_dict()}, indent=2))
+            return
+        homed = ", ".join(f"{a} {'yes' if h else 'no'}" for a, h in status.homed.items())
+        click.echo(f"port:     {status.port} ({status.firmware})")
+        click.echo(f"state:    {status.detail or status.state.value}")
+        unreferenced = "" if status.all_homed else "  (firmware's count; not homed, so not referenced)"
+        click.echo(f"pose:     {_pose_text(status.pose) + unreferenced if status.pose else 'unknown'}")
+        click.echo(f"homed:    {homed}")
+        if status.alarm:
+            click.echo(f"alarm:    {status.alarm}")
+
+    _run(port, bridge, baud, limits_file, action)
+
+
+@click.command("find-port")
+@click.option(
+    "--interactive/--list", default=None,
+    help="Find the mount by unplugging it (default when run in a terminal), or just list the ports.",
+)  # fmt: skip
+def find_port_command(interactive: bool | None) -> None:
+    """List serial ports (device, stable by-id path, description, serial number); interactively,
+    find the mount's port by unplugging it."""
+    import sys
+
+    from firmware_bridge.ports import describe_ports, list_ports
+
+    if interactive is None:
+        interactive = sys.stdin.isatty()
+    before = list_ports()
+    click.echo(describe_ports(before) if before else "no serial ports found")
+    if not interactive:
+        return
+    click.prompt("Unplug the mount's USB cable and press Enter", default="", show_default=False)
+    after = {p.device for p in list_ports()}
+    gone = [p for p in before if p.device not in after]
+    if len(gone) == 1:
+        port = gone[0]
+        click.echo(f"the mount is on {port.stable_path}  (plug it back in; use --port {port.stable_path})")
+    elif not gone:
+        raise click.ClickException("no port disappeared: was the cable connected? run find-port again")
+    else:
+        raise click.ClickException(
+            f"several ports disappeared ({', '.join(p.device for p in gone)}): unplug only the mount"
+        )
+
+
+@click.command("mock")
+@click.option("--link", type=click.Path(dir_okay=False), help="Also make this symlink to the pty.")
+@click.option("--fast", is_flag=True, help="Test speeds: moves and homing in milliseconds.")
+@click.option("--rate", type=float, help="Max rate of every axis, deg/min ($110-$112).")
+@click.option("--accel", type=float, help="Acceleration of every axis, deg/s^2 ($120-$122).")
+@click.option("--backlash", type=float, default=0.0, help="Backlash of every axis (deg / zoom units).")
+def mock_command(
+    link: str | None, fast: bool, rate: float | None, accel: float | None, backlash: float
+) -> None:
+    """Start the Grbl 1.1 mock firmware on a pseudo-terminal and print its path (Ctrl-C stops it)."""
+    import signal
+    import threading
+
+    from firmware_bridge import MountError
+    from firmware_bridge.mock import AXES, GrblSimulator
+
+    try:
+        sim = GrblSimulator(
+            fast=fast, rate_mm_min=rate, accel_mm_s2=accel, link=link,
+            backlash=dict.fromkeys(AXES, backlash),
+        )  # fmt: skip
+    except (MountError, OSError) as exc:
+        raise click.ClickException(f"cannot start the mock: {exc}") from None
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    with sim:
+        click.echo(sim.path)
+        where = f" (link {link})" if link else ""
+        hint = f"try `eyevla-edge status --port {sim.path}`"
+        click.echo(f"mock Grbl 1.1h on {sim.path}{where}: {hint}", err=True)
+        try:
+            while not done.wait(0.2):
+                pass
+        except KeyboardInterrupt:
+            pass
+
+
+COMMANDS = (find_port_command, home_command, jog_command, move_command, status_command, mock_command)

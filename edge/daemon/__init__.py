@@ -1,0 +1,1 @@
+"""The daemon: the service loop, its local HTTP API, settings, systemd notify, logs and metrics."""

@@ -1,0 +1,572 @@
+"""The daemon loop: one mount, one camera, one model; requests serialised through a bounded queue.
+
+A look: bring the mount to the start pose, grab a fresh frame, decide with the live limits (what the
+soft limits still allow from the current pose), move, wait until idle and settled, grab the after-
+frame, answer. A full queue answers `Busy` at once; every request has a deadline. Any failure answers
+the caller with a `ServiceError` that says what happened and what to do, and leaves the mount stopped;
+after an alarm or a lost link the next request says "home first", and `home` reopens a lost link.
+
+Only the worker thread commands motion (look, home, move). `stop_motion`, `status` and the frame
+store may be used from any thread. The worker's loop is what vouches for the daemon to systemd: it
+pings the watchdog between requests and between the stages of one.
+"""
+
+from __future__ import annotations
+
+import itertools
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from edge.daemon.config import EdgeConfig
+from edge.daemon.errors import (
+    Aborted,
+    BadRequest,
+    Busy,
+    DeadlineExceeded,
+    MountUnavailable,
+    NeedsHoming,
+    ServiceError,
+    ShuttingDown,
+    service_error_from,
+)
+from edge.daemon.frames import FrameStore, decision_to_dict
+from edge.daemon.logs import Metrics, log_event
+from edge.daemon.sdnotify import Notifier
+from firmware_bridge import (
+    ConnectionLost,
+    FirmwareAlarm,
+    Mount,
+    MountError,
+    MountState,
+    MountStatus,
+    MountTimeout,
+    Pose,
+)
+
+FrameGrabber = Callable[[], np.ndarray]
+
+
+@dataclass
+class Job:
+    """One queued request. The worker fills `result` or `error` and sets `done`."""
+
+    kind: str  # "look", "home", "move"
+    params: dict[str, Any]
+    deadline: float  # time.monotonic() by which it must be answered
+    id: int = 0
+    enqueued: float = field(default_factory=time.monotonic)
+    done: threading.Event = field(default_factory=threading.Event)
+    result: dict[str, Any] | None = None
+    error: ServiceError | None = None
+
+    def remaining_s(self) -> float:
+        return self.deadline - time.monotonic()
+
+
+class Service:
+    """The daemon: owns the mount (reopened through `mount_factory` after a lost link), the frame
+    grabber and the runtime, and serves requests one at a time on its worker thread.
+
+    runtime: an object with `decide(frame_bgr, instruction, limits=, action_source=, camera=)`
+    (edge.inference.runtime.Runtime). grab_frame: returns a fresh BGR frame taken after the call began.
+    """
+
+    def __init__(self, config: EdgeConfig, mount_factory: Callable[[], Mount], grab_frame: FrameGrabber,
+                 runtime: Any, *, camera_model: Any = None, notifier: Notifier | None = None,
+                 metrics: Metrics | None = None, fault_injector: Callable[[Mount, str], None] | None = None):
+        self.config = config
+        self._mount_factory = mount_factory
+        self._grab_frame = grab_frame
+        self.runtime = runtime
+        self.camera_model = camera_model
+        self.notifier = notifier or Notifier(env={})
+        self.metrics = metrics or Metrics()
+        self.frames = FrameStore(keep=config.frames_kept)
+        self._fault_injector = fault_injector
+        self._armed_fault: str | None = None
+        self._queue: queue.Queue[Job | None] = queue.Queue(maxsize=config.queue_size)
+        self._ids = itertools.count(1)
+        self._abort = threading.Event()
+        self._closing = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._current: Job | None = None
+        self._last_beat = time.monotonic()
+        self._mount: Mount | None = None
+        self._mount_lost: str | None = "not opened yet"
+        self._mount_lock = threading.Lock()
+        self._last_error: str | None = None
+        self._grab_lock = threading.Lock()  # camera objects need not be thread-safe
+
+    # ------------------------------------------------------------------ mount handle
+    @property
+    def mount(self) -> Mount | None:
+        """The open mount, or None while the link is lost (until `home` reopens it)."""
+        return self._mount
+
+    def open_mount(self) -> Mount:
+        """Open (or reopen) the mount through the factory."""
+        with self._mount_lock:
+            old, self._mount = self._mount, None
+        if old is not None:
+            _quietly(old.close)
+        try:
+            mount = self._mount_factory()
+        except MountError as exc:
+            self._mount_lost = str(exc)
+            raise MountUnavailable(f"cannot open the mount: {exc}",
+                                   fix="check the cable and the --port setting, then POST /v1/home") from exc
+        with self._mount_lock:
+            self._mount = mount
+            self._mount_lost = None
+        return mount
+
+    def _require_mount(self) -> Mount:
+        mount = self._mount
+        if mount is None:
+            raise MountUnavailable(f"the mount is not connected ({self._mount_lost})",
+                                   fix="reconnect it, then POST /v1/home to reopen and home")
+        return mount
+
+    def grab(self) -> np.ndarray:
+        """A fresh frame from the camera (serialised: API threads and the worker share it)."""
+        from edge.frames import CameraError
+
+        with self._grab_lock:
+            try:
+                return self._grab_frame()
+            except CameraError as exc:
+                raise ServiceError(f"camera: {exc}", code="camera", http_status=503,
+                                   fix="check the camera (cable, URL, --camera); GET /v1/frame.jpg to test"
+                                   ) from exc
+
+    def snapshot_jpeg(self) -> bytes:
+        """Grab a frame now, keep it in the frame store, return its JPEG bytes."""
+        data = self.frames.get(self.frames.put(self.grab()))
+        assert data is not None
+        return data
+
+    def pose_tuple(self) -> tuple[float, float, float]:
+        """(pan_deg, tilt_deg, zoom_units) as the firmware reports it; for a virtual camera."""
+        return self._require_mount().position().as_tuple()
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self, home: str = "auto", warm: bool = True) -> None:
+        """Open the mount, home it (home = auto: when not homed; always; never), warm the model with
+        one decision, start the worker. Raises ServiceError/MountError when start-up fails."""
+        self.notifier.status("opening the mount")
+        mount = self._mount or self.open_mount()
+        log_event("mount_open", port=mount.port, homed=all(mount.homed.values()))
+        if home == "always" or (home == "auto" and not all(mount.homed.values())):
+            self.notifier.status("homing")
+            t0 = time.monotonic()
+            pose = mount.home(timeout=max(self.config.move_timeout_s, 60.0))
+            log_event("homed", ms=(time.monotonic() - t0) * 1000, pose=_pose_text(pose))
+            self._to_home_pose(mount)
+        if warm:
+            self.notifier.status("warming the model")
+            t0 = time.monotonic()
+            frame = self.grab()
+            self.runtime.decide(frame, "Look at the object in the centre.", limits=None)
+            log_event("model_warm", ms=(time.monotonic() - t0) * 1000)
+        self._worker = threading.Thread(target=self._run, name="eyevla-service", daemon=True)
+        self._worker.start()
+
+    def shutdown(self, park: bool | None = None) -> None:
+        """Stop taking requests, abort the current one (the mount decelerates), answer the queued
+        ones with ShuttingDown, park (config.park unless given) and close the mount. Idempotent."""
+        if self._closing.is_set():
+            return
+        self._closing.set()
+        self.notifier.stopping("stopping")
+        self._abort.set()
+        if self._current is not None and self._mount is not None:
+            _quietly(self._mount.stop)
+        self._drain(ShuttingDown("the daemon is shutting down", fix="retry when it is back"))
+        if self._worker is not None:
+            self._queue.put(None)  # wake it; it sees _closing and exits
+            self._worker.join(timeout=self.config.move_timeout_s + 5)
+        # A request queued in the instant between the first drain and the worker's exit.
+        self._drain(ShuttingDown("the daemon is shutting down", fix="retry when it is back"))
+        park = self.config.park if park is None else park
+        mount = self._mount
+        if mount is not None:
+            if park:
+                self._park(mount)
+            _quietly(mount.close)
+            log_event("mount_closed", port=mount.port)
+
+    def _to_home_pose(self, mount: Mount, timeout_s: float | None = None) -> Pose | None:
+        """After homing the mount sits at its switches, often outside the soft limits: go to
+        home_pose (clamped into the limits), the known pose every look can start from."""
+        pan, tilt, zoom = self.config.home_pose
+        result = mount.move_to(pan, tilt, zoom, clamp=True, timeout=timeout_s or self.config.move_timeout_s)
+        return result.pose
+
+    def _park(self, mount: Mount) -> None:
+        try:
+            if not all(mount.homed.values()):
+                log_event("park_skipped", level="warning", reason="not homed")
+                return
+            log_event("parked", pose=_pose_text(self._to_home_pose(mount)))
+        except MountError as exc:
+            log_event("park_failed", level="warning", error=str(exc))
+
+    def _drain(self, error: ServiceError) -> None:
+        while True:
+            try:
+                job = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            if job is not None:
+                self._finish(job, error=error)
+
+    # ------------------------------------------------------------------ requests
+    def submit(self, kind: str, params: dict[str, Any], deadline_s: float | None = None) -> Job:
+        """Queue a request; Busy at once when the queue is full, ShuttingDown when stopping."""
+        if self._closing.is_set():
+            raise ShuttingDown("the daemon is shutting down", fix="retry when it is back")
+        limit = self.config.deadline_s
+        deadline_s = limit if deadline_s is None else min(float(deadline_s), limit)
+        job = Job(kind, params, time.monotonic() + deadline_s, id=next(self._ids))
+        try:
+            self._queue.put_nowait(job)
+        except queue.Full:
+            self.metrics.inc("eyevla_busy_total")
+            raise Busy(f"{self.config.queue_size} requests are already waiting for the mount",
+                       fix="retry shortly (see Retry-After)") from None
+        self.metrics.set_gauge("eyevla_queue_depth", self._queue.qsize())
+        return job
+
+    def call(self, kind: str, params: dict[str, Any], deadline_s: float | None = None) -> dict[str, Any]:
+        """Submit and wait for the answer; raises the job's ServiceError."""
+        job = self.submit(kind, params, deadline_s)
+        # The worker always answers; the cap only guards against a worker that died.
+        grace = self.config.move_timeout_s + 10
+        if not job.done.wait(timeout=max(job.remaining_s(), 0) + grace):
+            raise DeadlineExceeded(f"request {job.id} got no answer in time", fix="see GET /v1/status")
+        if job.error is not None:
+            raise job.error
+        assert job.result is not None
+        return job.result
+
+    def stop_motion(self) -> dict[str, Any]:
+        """Stop the mount now (any thread) and abort the current request."""
+        self._abort.set()
+        mount = self._mount
+        if mount is not None:
+            try:
+                mount.stop()
+            except MountError as exc:
+                raise service_error_from(exc) from exc
+        log_event("stop", current=self._current.id if self._current else None)
+        return {"stopped": True, "aborted": self._current.id if self._current else None}
+
+    def arm_fault(self, fault: str) -> dict[str, Any]:
+        """Debug only (sim://): inject `fault` into the mock just after the next move is sent."""
+        if self._fault_injector is None or not self.config.debug_faults:
+            raise ServiceError("fault injection is off", code="forbidden", http_status=403,
+                               fix="start the daemon with --port sim:// and debug_faults = true")
+        self._armed_fault = fault
+        return {"armed": fault}
+
+    def status(self) -> dict[str, Any]:
+        mount = self._mount
+        out: dict[str, Any] = {
+            "mount": None,
+            "mount_lost": self._mount_lost,
+            "queue_depth": self._queue.qsize(),
+            "queue_size": self.config.queue_size,
+            "current_request": self._current.id if self._current else None,
+            "last_error": self._last_error,
+            "healthy": self.healthy()[0],
+        }
+        if mount is not None:
+            status = mount.status()
+            out["mount"] = status.to_dict()
+            out["limits"] = mount.limits.to_dict()
+        return out
+
+    def healthy(self) -> tuple[bool, str]:
+        """(ok, reason): the worker runs and its loop went round recently."""
+        if self._worker is None or not self._worker.is_alive():
+            return False, "the service loop is not running"
+        budget = self.config.deadline_s + self.config.move_timeout_s + 5
+        age = time.monotonic() - self._last_beat
+        if age > budget:
+            return False, f"the service loop has not gone round for {age:.0f} s"
+        return True, "ok"
+
+    # ------------------------------------------------------------------ the worker
+    def _beat(self) -> None:
+        self._last_beat = time.monotonic()
+        self.notifier.watchdog_if_due()  # never raises: a missing manager must not stop the loop
+
+    def _run(self) -> None:
+        while not self._closing.is_set():
+            self._beat()
+            try:
+                job = self._queue.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            if job is None:
+                continue
+            self.metrics.set_gauge("eyevla_queue_depth", self._queue.qsize())
+            if self._closing.is_set():
+                self._finish(job, error=ShuttingDown("the daemon is shutting down"))
+                continue
+            self._serve(job)
+
+    def _serve(self, job: Job) -> None:
+        self._current = job
+        self._abort.clear()
+        t0 = time.monotonic()
+        try:
+            if job.remaining_s() <= 0:
+                raise DeadlineExceeded(f"request {job.id} waited {t0 - job.enqueued:.1f} s in the queue, "
+                                       f"past its deadline", fix="retry, or send fewer requests at once")
+            handler = {"look": self._look, "home": self._home, "move": self._move}[job.kind]
+            result = handler(job)
+            self._finish(job, result=result)
+        except ServiceError as exc:
+            self._fail(job, exc)
+        except MountError as exc:
+            self._fail(job, service_error_from(exc))
+        except Exception as exc:  # answer the caller; the loop must survive a bad decision
+            log_event("request_crashed", level="error", id=job.id, error=repr(exc))
+            self._fail(job, ServiceError(f"{job.kind} failed: {type(exc).__name__}: {exc}",
+                                         fix="see the daemon's log (journalctl -u eyevla-edge)"))
+        finally:
+            self._current = None
+            elapsed = time.monotonic() - t0
+            self.metrics.observe("eyevla_request_seconds", elapsed, kind=job.kind)
+            self._beat()
+
+    def _finish(self, job: Job, result: dict[str, Any] | None = None,
+                error: ServiceError | None = None) -> None:
+        job.result, job.error = result, error
+        label = "ok" if error is None else error.code
+        self.metrics.inc("eyevla_requests_total", kind=job.kind, outcome=label)
+        job.done.set()
+
+    def _fail(self, job: Job, error: ServiceError) -> None:
+        """Leave the mount stopped in a known state, note whether it is lost, answer the caller."""
+        mount = self._mount
+        if isinstance(error.__cause__, ConnectionLost):
+            self._mark_lost(str(error.__cause__))
+        elif mount is not None:
+            try:
+                status = mount.status()  # documented never to raise: DISCONNECTED on a lost link
+            except MountError as exc:
+                status = MountStatus(MountState.UNKNOWN, None, mount.homed, detail=str(exc))
+            if status.state == MountState.DISCONNECTED:
+                self._mark_lost(status.detail or "the link went down")
+                lost = ConnectionLost(f"the link to {mount.port} went down", port=mount.port)
+                error = service_error_from(lost)
+            elif status.alarm:
+                # The firmware has halted the motors itself and answers nothing until reset: a stop
+                # would only wait for replies. Say it was the alarm, whatever error surfaced first.
+                if error.code in ("mount_timeout", "mount", "internal"):
+                    cause = error
+                    error = service_error_from(FirmwareAlarm(status.alarm, port=mount.port))
+                    error.__context__ = cause
+            else:
+                try:
+                    mount.stop()
+                except ConnectionLost as exc:
+                    self._mark_lost(str(exc))
+                except MountError as exc:
+                    log_event("stop_failed", level="warning", error=str(exc))
+        self._last_error = f"{error.code}: {error.message}"
+        self.metrics.inc("eyevla_errors_total", kind=job.kind, error=error.code)
+        log_event("request_failed", level="warning", id=job.id, kind=job.kind, error=error.code,
+                  message=error.message)
+        self._finish(job, error=error)
+
+    def _mark_lost(self, why: str) -> None:
+        with self._mount_lock:
+            old, self._mount = self._mount, None
+            self._mount_lost = why
+        if old is not None:
+            _quietly(old.close)
+
+    def _check(self, job: Job, stage: str) -> None:
+        """Between stages: ping the watchdog, honour /v1/stop and the deadline."""
+        self._beat()
+        if self._stopped():
+            raise Aborted(f"request {job.id} was stopped before {stage}", fix="send the request again")
+        if job.remaining_s() <= 0:
+            raise DeadlineExceeded(f"request {job.id} ran past its deadline before {stage}",
+                                   fix="raise deadline_s, or use start_pose 'current' to skip the start move")
+
+    def _stopped(self) -> bool:
+        # _closing too: a shutdown's abort can land just before _serve clears the flag for a new job.
+        return self._abort.is_set() or self._closing.is_set()
+
+    def _move_timeout(self, job: Job) -> float:
+        return max(0.1, min(self.config.move_timeout_s, job.remaining_s()))
+
+    def _execute_move(self, job: Job, mount: Mount, relative: bool, pan: float | None,
+                      tilt: float | None, zoom: float | None, clamp: bool) -> Any:
+        """Send one move, fire an armed debug fault while it runs, wait for idle within the deadline."""
+        if relative:
+            result = mount.move_by(pan or 0.0, tilt or 0.0, zoom or 0.0, clamp=clamp, wait=False)
+        else:
+            result = mount.move_to(pan, tilt, zoom, clamp=clamp, wait=False)
+        fault, self._armed_fault = self._armed_fault, None
+        if fault is not None and self._fault_injector is not None:
+            log_event("fault_injected", fault=fault, id=job.id)
+            self._fault_injector(mount, fault)
+        try:
+            pose = mount.wait_idle(self._move_timeout(job))
+        except MountTimeout as exc:
+            if job.remaining_s() <= 0:
+                raise DeadlineExceeded(f"request {job.id} ran past its deadline while moving; the mount "
+                                       f"was stopped", fix="raise deadline_s or move_timeout_s") from exc
+            raise
+        if self._stopped():
+            raise Aborted(f"request {job.id} was stopped during its move", fix="send the request again")
+        return result, pose
+
+    def _settle(self) -> None:
+        if self.config.settle_ms > 0:
+            time.sleep(self.config.settle_ms / 1000)
+
+    def _home(self, job: Job) -> dict[str, Any]:
+        t0 = time.monotonic()
+        reopened = False
+        mount = self._mount
+        if mount is None:
+            mount = self.open_mount()
+            reopened = True
+        axes = job.params.get("axes")
+        pose = mount.home(axes, timeout=max(self._move_timeout(job), 1.0))
+        if all(mount.homed.values()):
+            self._check(job, "the move to home_pose")
+            pose = self._to_home_pose(mount, self._move_timeout(job)) or pose
+        log_event("homed", id=job.id, reopened=reopened, pose=_pose_text(pose))
+        return {"homed": mount.homed, "pose": pose.to_dict(), "reopened": reopened,
+                "timings_ms": {"total": _ms(t0)}}
+
+    def _move(self, job: Job) -> dict[str, Any]:
+        t0 = time.monotonic()
+        mount = self._require_mount()
+        p = job.params
+        result, pose = self._execute_move(job, mount, p["relative"], p.get("pan_deg"), p.get("tilt_deg"),
+                                          p.get("zoom_units"), p.get("clamp", False))
+        return {"target": result.target.to_dict(), "clamped": list(result.clamped), "pose": pose.to_dict(),
+                "timings_ms": {"total": _ms(t0)}}
+
+    def _start_pose(self, job: Job, mount: Mount, start_pose: str) -> None:
+        if start_pose == "current":
+            return
+        wide = (None, None, max(mount.limits.zoom.min, 0.0))  # widest zoom at the current pan/tilt
+        target = self.config.home_pose if start_pose == "home" else wide
+        if start_pose == "wide" and abs(mount.position().zoom_units - target[2]) < 1e-6:
+            return
+        self._execute_move(job, mount, False, *target, clamp=True)
+        self._settle()
+
+    def live_limits(self, mount: Mount) -> Any:
+        """The relative moves the soft limits still allow from the current pose, as ActionLimits."""
+        from edge.inference.grammar import ActionLimits
+
+        pose = mount.position()
+        lim = mount.limits
+        outside = [f"{axis} {pose.value(axis):g} (limits [{lim.axis(axis).min:g}, {lim.axis(axis).max:g}])"
+                   for axis in ("pan", "tilt", "zoom") if not lim.axis(axis).contains(pose.value(axis))]
+        if outside:
+            raise ServiceError(f"the mount is outside its soft limits: {', '.join(outside)}; no single "
+                               f"action is safe from here", code="outside_limits", http_status=409,
+                               fix="use start_pose 'home', or POST /v1/move to a pose inside the limits")
+        zoom_lo = max(0.0, lim.zoom.min - pose.zoom_units)  # zoom only increases
+        zoom_hi = max(zoom_lo, lim.zoom.max - pose.zoom_units)
+        return ActionLimits(pan=(lim.pan.min - pose.pan_deg, lim.pan.max - pose.pan_deg),
+                            tilt=(lim.tilt.min - pose.tilt_deg, lim.tilt.max - pose.tilt_deg),
+                            zoom=(zoom_lo, zoom_hi))
+
+    def _look(self, job: Job) -> dict[str, Any]:
+        p = job.params
+        timings: dict[str, float] = {}
+        t_all = time.monotonic()
+        mount = self._require_mount()
+        not_homed = [a for a, ok in mount.homed.items() if not ok]
+        if not_homed and (p["execute"] or p["start_pose"] != "current"):
+            raise NeedsHoming(f"axis {', '.join(not_homed)} is not homed (after an alarm, a reconnect or "
+                              f"a power cycle)", fix="POST /v1/home, then send the look again")
+        t = time.monotonic()
+        self._start_pose(job, mount, p["start_pose"])
+        timings["start_pose"] = _ms(t)
+        self._check(job, "the frame")
+        t = time.monotonic()
+        frame = self.grab()
+        before_id = self.frames.put(frame)
+        timings["frame"] = _ms(t)
+        start = mount.position()
+        limits = self.live_limits(mount)
+        self._check(job, "the decision")
+        t = time.monotonic()
+        try:
+            decision = self.runtime.decide(frame, p["instruction"], limits=limits,
+                                           action_source=p["action_source"], camera=self.camera_model,
+                                           pose=start.as_tuple())
+        except ValueError as exc:  # the runtime names the input it cannot use
+            raise BadRequest(f"the model cannot take this request: {exc}",
+                             fix="change the instruction or the action_source") from exc
+        timings["decide"] = _ms(t)
+        self.metrics.inc("eyevla_decisions_total", source=p["action_source"])
+        action = decision.action
+        out: dict[str, Any] = {
+            "id": job.id,
+            "instruction": p["instruction"],
+            "decision": decision_to_dict(decision),
+            "start_pose": start.to_dict(),
+            "executed": False,
+            "move": None,
+            "before_frame_url": f"/v1/frame.jpg?id={before_id}",
+        }
+        if p["execute"]:
+            self._check(job, "the move")
+            t = time.monotonic()
+            # clamp=True only absorbs float rounding: the grammar already kept the action in the limits.
+            result, _pose = self._execute_move(job, mount, True, action.pan_deg, action.tilt_deg,
+                                              action.zoom_units, clamp=True)
+            self._settle()
+            timings["move"] = _ms(t)
+            out["executed"] = True
+            out["move"] = {"target": result.target.to_dict(), "clamped": list(result.clamped)}
+            self._check(job, "the after-frame")
+            t = time.monotonic()
+            after = self.grab()
+            timings["after_frame"] = _ms(t)
+            out["after_frame_url"] = f"/v1/frame.jpg?id={self.frames.put(after)}"
+        final = mount.position()
+        out["final_pose"] = final.to_dict()
+        timings["total"] = _ms(t_all)
+        out["timings_ms"] = timings
+        self.metrics.observe("eyevla_look_seconds", timings["total"] / 1000)
+        log_event("look_done", id=job.id, pan=action.pan_deg, tilt=action.tilt_deg, zoom=action.zoom_units,
+                  executed=p["execute"], ms=timings["total"], decide_ms=timings["decide"])
+        return out
+
+
+def _quietly(fn: Callable[[], Any]) -> None:
+    try:
+        fn()
+    except Exception as exc:  # best effort on the way down; log it, never mask the first error
+        log_event("cleanup_failed", level="warning", what=getattr(fn, "__qualname__", "?"), error=repr(exc))
+
+
+def _ms(t0: float) -> float:
+    return round((time.monotonic() - t0) * 1000, 3)
+
+
+def _pose_text(pose: Pose | None) -> str:
+    if pose is None:
+        return "unknown"
+    return f"{pose.pan_deg:.2f},{pose.tilt_deg:.2f},{pose.zoom_units:.1f}"

@@ -1,0 +1,1 @@
+"""Simulation: generated scenes with labelled objects and the virtual PTZ camera that renders them."""

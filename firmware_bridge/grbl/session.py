@@ -1,0 +1,303 @@
+"""One exchange with Grbl at a time: reading lines, `ok`/`error` waits, status polls, alarm recovery.
+
+`GrblSession` is the part of `GrblMount` that talks: it expects the attributes
+`GrblMount.__init__` sets (`_link`, `_io`, `axes`, the timeouts and the state flags).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+
+from firmware_bridge.errors import (
+    ConnectionLost,
+    FirmwareAlarm,
+    FirmwareError,
+    HomingError,
+    MountConfigError,
+    MountTimeout,
+)
+from firmware_bridge.grbl.link import _LOST
+from firmware_bridge.grbl.protocol import (
+    CRITICAL_ALARMS,
+    HOMING_ALARMS,
+    LINE_BUFFER_SIZE,
+    MSG_RESET_TO_CONTINUE,
+    MSG_UNLOCK,
+    RT_RESET,
+    RT_STATUS,
+    LineKind,
+    StatusParseError,
+    StatusReport,
+    banner_version,
+    classify_line,
+    describe_alarm,
+    describe_error,
+    parse_status,
+)
+from firmware_bridge.mount import AXES, Pose
+
+log = logging.getLogger(__name__)
+
+
+class GrblSession:
+    """Line handling, one exchange and the alarm recovery of a `GrblMount` (a mixin)."""
+
+    # ---- reading lines -------------------------------------------------------------------------
+    def _pump_one(self, deadline: float) -> LineKind | None:
+        """Handle at most one received line (waiting until `deadline`); its kind, or None."""
+        try:
+            item = self._link.lines.get(timeout=max(0.0, deadline - time.monotonic()))
+        except queue.Empty:
+            return None
+        if item is _LOST:
+            self._on_lost()
+        return self._handle(item)
+
+    def _settle(self, seconds: float) -> None:
+        """Handle whatever arrives in the next `seconds` (async messages)."""
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self._pump_one(deadline)
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                item = self._link.lines.get_nowait()
+            except queue.Empty:
+                return
+            if item is _LOST:
+                self._on_lost()
+            self._handle(item)
+
+    def _handle(self, text: str) -> LineKind:
+        """Apply what one line says about the firmware's state; return its kind for the waiter."""
+        self._last_text = text
+        line = classify_line(text)
+        kind = line.kind
+        if kind is LineKind.STATUS:
+            try:
+                report = parse_status(text)
+            except StatusParseError:
+                kind = LineKind.UNKNOWN
+            else:
+                self._status = report
+                if report.wco is not None:
+                    self._wco = report.wco
+                if report.state == "Alarm":
+                    self._unhome()  # also when the ALARM/banner line that led here was lost
+        elif kind is LineKind.ALARM:
+            log.warning("%s: ALARM:%s (%s)", self.port, line.code, describe_alarm(line.code or 0))
+            self._alarm_code = line.code
+            self._alarm_count += 1
+            self._needs_recovery = True
+            self._reset_msg_seen = False
+            self._awaiting_banner = True
+            self._unhome()
+        elif kind is LineKind.MESSAGE:
+            if text == MSG_RESET_TO_CONTINUE:
+                self._reset_msg_seen = True
+            elif text == MSG_UNLOCK:
+                self._unhome()
+        elif kind is LineKind.BANNER:
+            self._banner_seen = True
+            version = banner_version(text)
+            if version:
+                self.firmware = f"Grbl {version}"
+            if not (self._expect_reset or self._awaiting_banner):
+                log.warning("%s: the firmware restarted unasked; axes are un-homed", self.port)
+                self._unhome()
+            self._expect_reset = self._awaiting_banner = False
+            self._wco = None
+        if kind is LineKind.UNKNOWN:
+            self.garbled_lines += 1
+            log.warning("%s: ignoring an unreadable line %r", self.port, text)
+        return kind
+
+    def _unhome(self) -> None:
+        self._homed = dict.fromkeys(AXES, False)
+
+    def _on_lost(self) -> None:
+        self._lost = self._link.lost or self._lost
+        self._unhome()
+        self._target = None
+        raise ConnectionLost(
+            f"lost the link to {self.port} ({self._lost}): the mount's position is unknown; "
+            f"reconnect and home again",
+            port=self.port,
+        )
+
+    def _write(self, data: bytes) -> None:
+        try:
+            self._link.write(data)
+        except ConnectionLost:
+            self._on_lost()
+
+    def _check_link(self) -> None:
+        if self._lost is not None or self._link.lost is not None:
+            self._on_lost()
+
+    def _catch_up(self) -> None:
+        """Before an exchange: fail on a lost link, handle the lines that arrived unasked
+        (alarms, restarts) and run the alarm recovery they call for."""
+        self._check_link()
+        self._drain()
+        if self._needs_recovery:
+            self._recover()
+
+    # ---- one exchange ---------------------------------------------------------------------------
+    def _command(self, line: str, timeout: float | None = None) -> list[str]:
+        """Send one line and wait for its `ok`; return the messages/settings printed before it.
+
+        Raises FirmwareError (error:N or a garbled reply), FirmwareAlarm (an alarm arrived; the
+        recovery has run), MountTimeout, ConnectionLost.
+        """
+        if len(line) >= LINE_BUFFER_SIZE:
+            raise MountConfigError(f"line too long for Grbl ({len(line)} >= {LINE_BUFFER_SIZE}): {line!r}")
+        timeout = self.reply_timeout_s if timeout is None else timeout
+        with self._io:
+            self._catch_up()
+            mark = self._alarm_count
+            self._write(line.encode("ascii") + b"\n")
+            deadline = time.monotonic() + timeout
+            info: list[str] = []
+            garbled = False
+            while True:
+                kind = self._pump_one(deadline)
+                if self._alarm_count != mark:
+                    raise self._alarm_error(f"while running {line!r}")
+                if kind is None:
+                    if garbled:
+                        raise FirmwareError(
+                            f"garbled reply from {self.port} to {line!r}: its outcome is unknown; "
+                            f"check the cable and baud rate",
+                            line=line,
+                            port=self.port,
+                        )
+                    raise MountTimeout(
+                        f"no reply from {self.port} to {line!r} within {timeout:g} s: is the firmware "
+                        f"running? (Grbl answers nothing while in an alarm lock)",
+                        port=self.port,
+                    )
+                if kind is LineKind.OK:
+                    return info
+                if kind is LineKind.ERROR:
+                    code = int(self._last_error_code())
+                    raise FirmwareError(
+                        f"{self.port} refused {line!r}: error:{code} ({describe_error(code)})",
+                        code=code,
+                        line=line,
+                        port=self.port,
+                    )
+                if kind is LineKind.UNKNOWN:
+                    # maybe our reply, garbled: wait a moment for a real one, then give up
+                    garbled = True
+                    deadline = min(deadline, time.monotonic() + max(0.1, 4 * self.status_timeout_s))
+                elif kind in (LineKind.MESSAGE, LineKind.SETTING):
+                    info.append(self._last_text)
+                elif kind is LineKind.BANNER and not self._expect_reset:
+                    raise FirmwareAlarm(
+                        f"{self.port} restarted while running {line!r}: axes are un-homed; home again",
+                        port=self.port,
+                    )
+
+    _last_text = ""  # the last raw line handled (for error codes and info lines)
+
+    def _last_error_code(self) -> int:
+        return classify_line(self._last_text).code or 0
+
+    def _read_status(self) -> StatusReport:
+        """Ask `?` until a status report comes (bounded retries, doubling wait)."""
+        with self._io:
+            self._check_link()
+            waited = 0.0
+            for attempt in range(self.retries):
+                self._write(RT_STATUS)
+                wait = self.status_timeout_s * (2**attempt)
+                waited += wait
+                deadline = time.monotonic() + wait
+                while True:
+                    kind = self._pump_one(deadline)
+                    if kind is None:
+                        break
+                    if kind is LineKind.STATUS:
+                        assert self._status is not None
+                        return self._status
+                    if self._needs_recovery and not self._recovering:
+                        self._recover()  # an alarm lock answers no status until it is reset
+                        return self._status_after_recovery
+            raise MountTimeout(
+                f"no status reply from {self.port} after {self.retries} tries ({waited:.2f} s): is the "
+                f"firmware running and the cable in? (Grbl answers no status while homing or in an "
+                f"alarm lock)",
+                port=self.port,
+            )
+
+    def _recover(self) -> None:
+        """After an alarm: reset when Grbl asks for it, wait for the banner, re-read the position."""
+        self._needs_recovery = False
+        self._recovering = True
+        try:
+            self._status_after_recovery = self._reset_after_alarm()
+        finally:
+            self._recovering = False
+
+    _recovering = False
+    _status_after_recovery: StatusReport | None = None
+
+    def _reset_after_alarm(self) -> StatusReport:
+        code = self._alarm_code
+        deadline = time.monotonic() + self.reply_timeout_s
+        if code in CRITICAL_ALARMS:
+            # Grbl ignores a reset sent before it prints "[MSG:Reset to continue]"
+            while not self._reset_msg_seen and self._pump_one(deadline) is not None:
+                pass
+            self._expect_reset = True
+            self._write(RT_RESET)
+        for attempt in range(2):
+            while self._awaiting_banner and self._pump_one(deadline) is not None:
+                pass
+            if not self._awaiting_banner:
+                break
+            if attempt == 0:  # the message or the banner got lost: one more reset
+                self._expect_reset = True
+                self._write(RT_RESET)
+                deadline = time.monotonic() + self.reply_timeout_s
+        else:
+            raise MountTimeout(f"{self.port} did not restart after ALARM:{code}", port=self.port)
+        self._settle(0.02)
+        report = self._read_status()
+        self._unhome()
+        self._target = None
+        return report
+
+    def _alarm_error(self, during: str) -> FirmwareAlarm:
+        if self._needs_recovery:
+            self._recover()
+        code = self._alarm_code or 0
+        where = self._pose_text()
+        cls = HomingError if code in HOMING_ALARMS else FirmwareAlarm
+        return cls(
+            f"ALARM:{code} ({describe_alarm(code)}) on {self.port} {during}: motion stopped, Grbl reset, "
+            f"{where}; all axes are un-homed: home again",
+            code=code,
+            port=self.port,
+        )
+
+    def _pose_text(self) -> str:
+        pose = self._pose_from(self._status)
+        if pose is None:
+            return "position unknown"
+        return (
+            f"position re-read as pan {pose.pan_deg:.3f} deg, tilt {pose.tilt_deg:.3f} deg, "
+            f"zoom {pose.zoom_units:.3f}"
+        )
+
+    def _pose_from(self, report: StatusReport | None) -> Pose | None:
+        if report is None:
+            return None
+        machine = report.machine_position(self._wco)
+        if machine is None:
+            return None
+        return Pose(*(self.axes[a].to_mount(machine[i]) for i, a in enumerate(AXES)))

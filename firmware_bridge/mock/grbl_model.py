@@ -1,0 +1,51 @@
+"""The Grbl simulator's constants and value types: banner, planner size, fast settings, `Faults`."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+from firmware_bridge.errors import MountConfigError
+
+AXES = ("pan", "tilt", "zoom")
+VERSION = "1.1h"
+BANNER = f"Grbl {VERSION} ['$' for help]"
+PLANNER_BLOCKS = 15
+HOMING_SEARCH_SCALAR = 1.5  # Grbl searches 1.5 x max travel for the switch
+HOMING_LOCATE_SCALAR = 5.0  # and 5 x pull-off when locating it slowly
+HARD_STOP_MM = 2.0  # the mechanism's end stop lies this far beyond each switch
+FAST_SETTINGS: dict[int, float] = {  # sim://?fast=1 : moves and homing in milliseconds (tests)
+    110: 120000.0, 111: 120000.0, 112: 240000.0,
+    120: 100000.0, 121: 100000.0, 122: 200000.0,
+    24: 30000.0, 25: 240000.0,
+}  # fmt: skip
+
+
+@dataclass
+class Faults:
+    """Fault injection; change fields at any time (the simulator reads them under its lock)."""
+
+    reply_delay_s: float = 0.0  # every reply leaves this much later
+    drop_output_bytes: int = 0  # drop the next N bytes the firmware writes
+    garble_output_bytes: int = 0  # corrupt the next N bytes the firmware writes
+    drop_input_bytes: int = 0  # drop the next N bytes the firmware receives
+    mute: bool = False  # read everything, answer nothing
+    switch_missing: set[str] = field(default_factory=set)  # axes whose limit switch never triggers
+    stalled: set[str] = field(default_factory=set)  # axes whose motor misses every step
+
+
+@dataclass
+class _Block:
+    kind: str  # "G0", "G1", "jog"
+    target: list[float]
+    feed_mm_min: float | None = None
+
+
+_WORD_RE = re.compile(r"([A-Z])([-+]?(?:\d+\.?\d*|\.\d+))?")
+
+
+def _index(axis: str) -> int:
+    try:
+        return AXES.index(axis)
+    except ValueError:
+        raise MountConfigError(f"unknown axis {axis!r}: use one of {', '.join(AXES)}") from None

@@ -1,0 +1,484 @@
+"""A Grbl 1.1 firmware simulator behind a real pseudo-terminal, for CI and the demo.
+
+The client opens `GrblSimulator.path` with plain pyserial, exactly like `/dev/ttyUSB0`. The
+simulator runs one thread that reads bytes from the pty master, acts on real-time bytes at once,
+executes lines the way Grbl does (planner queue, `ok`/`error:N`, `$$` settings, `$H` homing, `$J=`
+jogging, `G53 G0/G1` motion) and integrates motion with per-axis max rate ($110-$112, per minute)
+and acceleration ($120-$122, per second squared).
+
+Physical model (per axis, in machine mm = degrees / zoom units):
+- the *motor* position: where the stepper really is; limit switches sit at motor 0 (the max end)
+  and motor -$13x (the min end), fixed when the simulator is built (`switch_travel` moves the min
+  switch, so the physical travel can differ from what $13x says, as on a misconfigured board);
+  the firmware boots believing it is at 0 wherever the motor is, and homing makes firmware and
+  motor agree;
+- the *output* position: what the optics see, which lags the motor by up to `backlash` after a
+  reversal (output stays within [motor - backlash, motor]);
+- a stalled axis (fault) misses every step: the firmware still counts, the motor stays.
+
+`physical_pose()` gives the output in mount coordinates (pan deg, tilt deg, zoom units) using the
+same origin convention as the client (`grbl.protocol.default_origins`), for the virtual camera.
+
+Alarm behaviour follows Grbl 1.1: boots into Alarm when homing is enabled; ALARM:1 (hard limit) and
+ALARM:2 (soft limit) print `[MSG:Reset to continue]`, ignore resets sent before that message and
+answer no status until reset; a reset during motion raises ALARM:3 (6 while homing); a line that
+raised ALARM:2 gets its `ok` only at the reset; no status reports while homing runs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import random
+import re
+import select
+import termios
+import threading
+import time
+import tty
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from firmware_bridge.errors import MountConfigError
+from firmware_bridge.grbl.protocol import (
+    CRITICAL_ALARMS,
+    DEFAULT_SETTINGS,
+    MSG_RESET_TO_CONTINUE,
+    MSG_UNLOCK,
+    RX_BUFFER_SIZE,
+    default_origins,
+    format_number,
+)
+from firmware_bridge.mock.grbl_gcode import GcodeMixin
+from firmware_bridge.mock.grbl_model import (
+    AXES,
+    BANNER,
+    FAST_SETTINGS,
+    PLANNER_BLOCKS,
+    VERSION,
+    Faults,
+    _Block,
+    _index,
+)
+from firmware_bridge.mock.grbl_motion import MotionMixin
+
+__all__ = ["AXES", "BANNER", "FAST_SETTINGS", "VERSION", "Faults", "GrblSimulator", "simulator_from_query"]
+
+
+class GrblSimulator(GcodeMixin, MotionMixin):
+    """A simulated Grbl 1.1 board on a pty. Use as a context manager or call close().
+
+    settings: overrides of `DEFAULT_SETTINGS` ($N -> value), kept for the simulator's lifetime.
+    rate_mm_min / accel_mm_s2 / seek_mm_min / feed_mm_min / pulloff_mm: shortcuts for
+    $110-112 / $120-122 / $25 / $24 / $27. fast=True applies FAST_SETTINGS first (tests).
+    backlash: axis name -> mm (deg or units). start: axis name -> motor position at power-up
+    (machine mm; default the middle of travel). switch_travel: axis name -> distance between its
+    two limit switches (mm; default $13x): the physical travel, which calibration's switch probe
+    measures. link: also create this symlink to the pty.
+    """
+
+    def __init__(
+        self,
+        *,
+        settings: Mapping[int, float] | None = None,
+        fast: bool = False,
+        rate_mm_min: float | None = None,
+        accel_mm_s2: float | None = None,
+        seek_mm_min: float | None = None,
+        feed_mm_min: float | None = None,
+        pulloff_mm: float | None = None,
+        backlash: Mapping[str, float] | None = None,
+        start: Mapping[str, float] | None = None,
+        switch_travel: Mapping[str, float] | None = None,
+        link: str | os.PathLike[str] | None = None,
+        tick_s: float = 0.002,
+        seed: int = 0,
+    ) -> None:
+        s = dict(DEFAULT_SETTINGS)
+        if fast:
+            s.update(FAST_SETTINGS)
+        for value, numbers in (
+            (rate_mm_min, (110, 111, 112)),
+            (accel_mm_s2, (120, 121, 122)),
+            (seek_mm_min, (25,)),
+            (feed_mm_min, (24,)),
+            (pulloff_mm, (27,)),
+        ):
+            if value is not None:
+                if not (math.isfinite(value) and value > 0):
+                    raise MountConfigError(
+                        f"mock option for ${numbers[0]} must be a positive number, got {value}"
+                    )
+                s.update(dict.fromkeys(numbers, float(value)))
+        for number, value in (settings or {}).items():
+            if number not in DEFAULT_SETTINGS:
+                raise MountConfigError(f"mock setting ${number} is not a Grbl 1.1 setting")
+            s[number] = float(value)
+        self.settings = s
+        self.faults = Faults()
+        self._rng = random.Random(seed)
+        self._tick_s = tick_s
+        travel = [s[130], s[131], s[132]]
+        self._max_switch = [0.0, 0.0, 0.0]
+        self._min_switch = [-t for t in travel]
+        for name, value in (switch_travel or {}).items():
+            if not (math.isfinite(value) and value > 0):
+                raise MountConfigError(
+                    f"mock switch_travel for {name} must be a positive number, got {value}"
+                )
+            self._min_switch[_index(name)] = -float(value)
+        self.limit_trips = 0  # hard-limit alarms raised by a switch during motion (tests)
+        self._origin = default_origins(travel, s[27])
+        self._backlash = [0.0, 0.0, 0.0]
+        for name, value in (backlash or {}).items():
+            if value < 0:
+                raise MountConfigError(f"mock backlash for {name} must be >= 0, got {value}")
+            self._backlash[_index(name)] = float(value)
+        self._motor = [-t / 2 for t in travel]
+        for name, value in (start or {}).items():
+            self._motor[_index(name)] = float(value)
+        self._output = list(self._motor)
+        self._lock = threading.RLock()
+        self._running = False
+        self._thread: threading.Thread | None = None
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave, termios.TCSANOW)
+        self.path = os.ttyname(self._slave)
+        self.link = Path(link) if link else None
+        if self.link is not None:
+            with contextlib.suppress(FileNotFoundError):
+                self.link.unlink()
+            self.link.symlink_to(self.path)
+        self._power_up()
+
+    # ---- lifetime -------------------------------------------------------------------------------
+    def _power_up(self) -> None:
+        self._pos = [0.0, 0.0, 0.0]  # what the firmware believes (machine mm)
+        self.state = "Alarm" if self.settings[22] else "Idle"
+        self.substate: int | None = None
+        self._critical = False
+        self._deferred_ok = 0
+        self._rx = bytearray()
+        self._planner: deque[_Block] = deque()
+        self._block: _Block | None = None
+        self._speed = 0.0  # mm/s along the current block
+        self._hold = False
+        self._cancel = False
+        self._homing: Any = None  # the homing generator while a cycle runs
+        self._homing_ok_pending = False
+        self._status_pending = False
+        self._out: deque[tuple[float, bytes]] = deque()
+        self._distance_relative = False
+        self._motion_mode = "G0"
+        self._feed: float | None = None
+        self._reports = 0
+        self.rx_overflows = 0
+        # per axis (min, max) machine mm the firmware position reached outside homing cycles
+        self.extremes: list[tuple[float, float]] = [(math.inf, -math.inf)] * 3
+        self.lines_received: list[str] = []  # every line executed, for tests
+        self._emit("")
+        self._emit(BANNER)
+        if self.state == "Alarm":
+            self._emit(MSG_UNLOCK)
+
+    def start(self) -> GrblSimulator:
+        """Start the firmware thread (idempotent). Returns self."""
+        with self._lock:
+            if self._running:
+                return self
+            self._running = True
+        self._thread = threading.Thread(target=self._run, name=f"grbl-mock {self.path}", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        """Stop the firmware and close the pty (the client sees a disconnect)."""
+        self._running = False
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+        for fd in (self._master, self._slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        self._master = self._slave = -1
+        if self.link is not None:
+            with contextlib.suppress(OSError):
+                self.link.unlink()
+
+    def disconnect(self) -> None:
+        """Fault: the cable is pulled now (the pty closes under the client)."""
+        self.close()
+
+    def __enter__(self) -> GrblSimulator:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- accessors for tests and the virtual camera -----------------------------------------
+    def reset_extremes(self) -> None:
+        """Forget the range motion has covered so far (see `extremes_mount`)."""
+        with self._lock:
+            self.extremes = [(math.inf, -math.inf)] * 3
+
+    def extremes_mount(self) -> dict[str, tuple[float, float]]:
+        """Per axis, the (min, max) firmware position motion reached since the last reset, in mount
+        units; homing cycles excluded. (inf, -inf) for an axis that has not moved."""
+        with self._lock:
+            return {a: (lo + self._origin[i], hi + self._origin[i]) for i, (a, (lo, hi)) in
+                    enumerate(zip(AXES, self.extremes, strict=True))}  # fmt: skip
+
+    def physical_pose(self) -> tuple[float, float, float]:
+        """What the optics see, in mount units (pan deg, tilt deg, zoom units), backlash included."""
+        with self._lock:
+            return tuple(o + c for o, c in zip(self._output, self._origin, strict=True))  # type: ignore[return-value]
+
+    def firmware_pose(self) -> tuple[float, float, float]:
+        """What the firmware believes, in mount units (no backlash, no stall)."""
+        with self._lock:
+            return tuple(p + c for p, c in zip(self._pos, self._origin, strict=True))  # type: ignore[return-value]
+
+    def machine_position(self) -> tuple[float, float, float]:
+        """The firmware's machine position (what MPos reports), mm."""
+        with self._lock:
+            return tuple(self._pos)  # type: ignore[return-value]
+
+    @property
+    def origin(self) -> tuple[float, float, float]:
+        """Mount coordinate of machine 0 per axis (the client's default mapping)."""
+        return tuple(self._origin)  # type: ignore[return-value]
+
+    def power_cycle(self) -> None:
+        """Fault: the board restarts (brown-out, USB reset). The firmware forgets its position
+        (boots at 0, in Alarm when homing is on); the motors stay where they are."""
+        with self._lock:
+            settings = self.settings
+            self._power_up()
+            self.settings = settings
+
+    def trip_limit(self, axis: str) -> None:
+        """Fault: the axis's limit switch fires now (ALARM:1 when hard limits are on)."""
+        with self._lock:
+            if self.settings[21] and not self._critical:
+                self._alarm(1)
+
+    def wait_until(self, predicate: Callable[[GrblSimulator], bool], timeout: float = 2.0) -> bool:
+        """Poll `predicate(self)` until true or `timeout` s; returns the last result."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                if predicate(self):
+                    return True
+            time.sleep(0.002)
+        with self._lock:
+            return predicate(self)
+
+    # ---- the firmware loop ----------------------------------------------------------------------
+    def _run(self) -> None:
+        last = time.monotonic()
+        while self._running:
+            busy = self._block is not None or self._homing is not None or self._out or self._rx
+            try:
+                ready, _, _ = select.select([self._master], [], [], self._tick_s if busy else 0.02)
+                data = os.read(self._master, 1024) if ready else b""
+            except (OSError, ValueError):
+                break
+            now = time.monotonic()
+            dt = min(now - last, 0.05)
+            last = now
+            with self._lock:
+                for b in data:
+                    self._receive(b)
+                if self._homing is not None:
+                    self._step_homing(dt)
+                else:
+                    self._step_motion(dt)
+                self._execute_lines()
+                if not self._flush(now):
+                    break
+        self._running = False
+
+    def _flush(self, now: float) -> bool:
+        """Write replies that are due. False when the pty is gone."""
+        chunks = bytearray()
+        while self._out and self._out[0][0] <= now:
+            chunks += self._out.popleft()[1]
+        if not chunks:
+            return True
+        f = self.faults
+        out = bytearray()
+        for b in chunks:
+            if f.drop_output_bytes > 0:
+                f.drop_output_bytes -= 1
+                continue
+            if f.garble_output_bytes > 0:
+                f.garble_output_bytes -= 1
+                b = self._rng.choice(b"#%&*@^{}")
+            out.append(b)
+        try:
+            os.write(self._master, bytes(out))
+        except OSError:
+            return False
+        return True
+
+    def _emit(self, line: str) -> None:
+        if self.faults.mute:
+            return
+        self._out.append((time.monotonic() + self.faults.reply_delay_s, (line + "\r\n").encode("ascii")))
+
+    # ---- bytes in -----------------------------------------------------------------------------
+    def _receive(self, b: int) -> None:
+        if self.faults.drop_input_bytes > 0:
+            self.faults.drop_input_bytes -= 1
+            return
+        if b == 0x18:
+            self._reset()
+            return
+        if self._critical:
+            return  # the critical lock ignores everything but reset, status requests included
+        if b == ord("?"):
+            if self._homing is not None:
+                self._status_pending = True  # answered once homing ends
+            else:
+                self._emit(self._status_line())
+        elif b == ord("!"):
+            if self.state == "Jog":
+                self._jog_cancel()
+            elif self.state == "Run":
+                self._hold = True
+                self.state, self.substate = "Hold", 1
+        elif b == ord("~"):
+            if self.state == "Hold" and self.substate == 0:
+                self._hold = False
+                self.state, self.substate = ("Run", None) if self._block or self._planner else ("Idle", None)
+        elif b == 0x85:
+            if self.state == "Jog":
+                self._jog_cancel()
+        elif b >= 0x80:
+            pass  # overrides and other extended real-time commands: accepted, not simulated
+        elif len(self._rx) < RX_BUFFER_SIZE - 1:
+            self._rx.append(b)
+        else:
+            self.rx_overflows += 1  # a real Grbl loses the byte, too
+
+    def _reset(self) -> None:
+        if self._homing is not None:
+            self._homing = None
+            self._emit_alarm(6)
+        elif self.state in ("Run", "Jog") or (self.state == "Hold" and self.substate == 1):
+            self._emit_alarm(3)
+        self._critical = False
+        self._block, self._speed, self._hold, self._cancel = None, 0.0, False, False
+        self._planner.clear()
+        self._rx.clear()
+        self._homing_ok_pending = False
+        self._status_pending = False
+        for _ in range(self._deferred_ok):
+            self._emit("ok")
+        self._deferred_ok = 0
+        if self.state != "Alarm":
+            self.state = "Idle"
+        self.substate = None
+        self._distance_relative, self._motion_mode, self._feed = False, "G0", None
+        self._reports = 0
+        self._emit("")
+        self._emit(BANNER)
+        if self.state == "Alarm":
+            self._emit(MSG_UNLOCK)
+
+    def _emit_alarm(self, code: int) -> None:
+        self.state, self.substate = "Alarm", None
+        self._emit(f"ALARM:{code}")
+
+    def _alarm(self, code: int) -> None:
+        """Stop everything and raise an alarm; critical ones lock until a reset."""
+        self._block, self._speed, self._hold = None, 0.0, False
+        self._planner.clear()
+        self._homing = None
+        self._emit_alarm(code)
+        if code in CRITICAL_ALARMS:
+            self._emit(MSG_RESET_TO_CONTINUE)
+            self._critical = True
+            self._rx.clear()
+            self._drain_input()  # a reset sent before the message is ignored, as on Grbl
+
+    def _drain_input(self) -> None:
+        while True:
+            try:
+                ready, _, _ = select.select([self._master], [], [], 0)
+                if not ready or not os.read(self._master, 4096):
+                    return
+            except OSError:
+                return
+
+    # ---- status -----------------------------------------------------------------------------------
+    def _status_line(self) -> str:
+        state = self.state if self.substate is None else f"{self.state}:{self.substate}"
+        mask = int(self.settings[10])
+        pos = ",".join(format_number(p) for p in self._pos)
+        fields = [state, f"MPos:{pos}" if mask & 1 else f"WPos:{pos}"]
+        if mask & 2:
+            fields.append(f"Bf:{PLANNER_BLOCKS - len(self._planner)},{RX_BUFFER_SIZE - 1 - len(self._rx)}")
+        fields.append(f"FS:{round(self._speed * 60)},0")
+        pins = "".join("XYZ"[i] for i in range(3) if self._switch(i))
+        if pins:
+            fields.append(f"Pn:{pins}")
+        if self._reports % 10 == 0:
+            fields.append("WCO:0.000,0.000,0.000")
+        elif self._reports % 10 == 1:
+            fields.append("Ov:100,100,100")
+        self._reports += 1
+        return "<" + "|".join(fields) + ">"
+
+
+SIM_OPTIONS = {
+    "rate": "rate_mm_min",
+    "accel": "accel_mm_s2",
+    "seek": "seek_mm_min",
+    "feed": "feed_mm_min",
+    "pulloff": "pulloff_mm",
+}
+
+
+def simulator_from_query(query: Mapping[str, Iterable[str]] | Mapping[str, str]) -> GrblSimulator:
+    """Build a simulator from `sim://?...` options: fast=1, rate, accel, seek, feed, pulloff,
+    backlash (all axes) or backlash_pan/_tilt/_zoom, switch_travel_pan/_tilt/_zoom (distance
+    between an axis's switches, default $13x), delay (reply delay s), homing=0|1 ($22),
+    and `sN=value` for any Grbl setting $N."""
+    kwargs: dict[str, Any] = {}
+    settings: dict[int, float] = {}
+    backlash: dict[str, float] = {}
+    switch_travel: dict[str, float] = {}
+    delay = 0.0
+    for key, raw in query.items():
+        value = raw if isinstance(raw, str) else list(raw)[-1]
+        try:
+            number = float(value)
+        except ValueError:
+            raise MountConfigError(f"sim:// option {key}={value!r} must be a number") from None
+        if key == "fast":
+            kwargs["fast"] = bool(number)
+        elif key in SIM_OPTIONS:
+            kwargs[SIM_OPTIONS[key]] = number
+        elif key == "backlash":
+            backlash.update(dict.fromkeys(AXES, number))
+        elif key.startswith("backlash_") and key[len("backlash_") :] in AXES:
+            backlash[key[len("backlash_") :]] = number
+        elif key.startswith("switch_travel_") and key[len("switch_travel_") :] in AXES:
+            switch_travel[key[len("switch_travel_") :]] = number
+        elif key == "delay":
+            delay = number
+        elif key == "homing":
+            settings[22] = number
+        elif re.fullmatch(r"s\d+", key):
+            settings[int(key[1:])] = number
+        else:
+            raise MountConfigError(
+                f"unknown sim:// option {key!r}: use fast, rate, accel, seek, feed, pulloff, backlash, "
+                f"backlash_<axis>, switch_travel_<axis>, delay, homing or s<N> (a Grbl setting)"
+            )
+    sim = GrblSimulator(settings=settings, backlash=backlash, switch_travel=switch_travel, **kwargs)
+    sim.faults.reply_delay_s = delay
+    return sim
