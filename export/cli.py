@@ -2,13 +2,29 @@
 
 from __future__ import annotations
 
+import importlib.util
+import sys
+
 import click
+
+BUILD_SIDE = ("torch", "transformers", "onnx", "onnxscript", "safetensors")
+INSTALL_HINT = "pip install torch==2.13.0 && pip install 'eyevla-edge[export]'"
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="eyevla-edge")
 def main() -> None:
     """eyevla-export: turn a fine-tuned EyeVLA checkpoint into an ONNX bundle for eyevla-edge."""
+
+
+def require_build_side(command: str) -> None:
+    """Exit 2 with one line when the `export` extra is missing (a device install has no torch)."""
+    missing = [m for m in BUILD_SIDE if importlib.util.find_spec(m) is None]
+    if missing:
+        click.echo(f"Error: eyevla-export {command} needs the build-time `export` extra, and this install "
+                   f"lacks {', '.join(missing)}; install it with `{INSTALL_HINT}` (torch 2.13.0 is the "
+                   f"CPU build), or run it on a build machine and copy the result", err=True)
+        sys.exit(2)
 
 
 def _threads(n: int) -> None:
@@ -24,6 +40,7 @@ def _threads(n: int) -> None:
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the random weights.")
 def tiny(out: str, size: str, seed: int) -> None:
     """Write a random-weight EyeVLA-shaped Qwen2.5-VL checkpoint (offline stand-in for a real one)."""
+    require_build_side("tiny")
     from export.tiny import make_checkpoint
 
     try:
@@ -33,34 +50,85 @@ def tiny(out: str, size: str, seed: int) -> None:
     click.echo(f"wrote {size} checkpoint to {path}")
 
 
+WEIGHT_FORMATS = ("int8", "nbits8", "nbits4", "fp32")
+TRACED_WEIGHTS = ("int8", "nbits8", "fp32")  # what export/quantize.py can do after a torch.onnx trace
+
+
+def resolve_weights(weights: str | None, quantize: str | None, int8_method: str | None) -> str:
+    """The decoder's weight format from `--weights`, or from the older `--quantize`/`--int8-method`.
+
+    --quantize fp32 -> fp32; --quantize int8 -> int8 (or nbits8 with --int8-method nbits8); the
+    default is int8. --quantize int8 goes with any quantized --weights; a contradiction is refused,
+    naming both options.
+    """
+    if quantize == "fp32" and int8_method is not None:
+        raise click.UsageError(f"--int8-method {int8_method} means nothing with --quantize fp32; drop one")
+    implied = "fp32" if quantize == "fp32" else ("nbits8" if int8_method == "nbits8" else "int8")
+    if weights is None:
+        return implied
+    if quantize is not None and (quantize == "fp32") != (weights == "fp32"):
+        raise click.UsageError(f"--weights {weights} contradicts --quantize {quantize}; pass only --weights")
+    if int8_method is not None and implied != weights:
+        raise click.UsageError(f"--weights {weights} contradicts --int8-method {int8_method} (which means "
+                               f"{implied}); pass only --weights")
+    return weights
+
+
 @main.command("build")
 @click.option("--model", "model_dir", required=True, type=click.Path(), help="Checkpoint directory.")
 @click.option("--out", required=True, type=click.Path(), help="Bundle directory to create.")
-@click.option("--quantize", type=click.Choice(["int8", "fp32"]), default="int8", show_default=True)
+@click.option("--weights", type=click.Choice(WEIGHT_FORMATS), default=None,
+              help="Decoder linear layers: int8 (dynamic, MatMulInteger), nbits8/nbits4 (MatMulNBits 8/4-bit "
+                   "in blocks of --block-size) or fp32  [default: int8]")
+@click.option("--embed", type=click.Choice(["int4", "int8", "fp32"]), default=None,
+              help="Embedding table [default: int4 for nbits4, int8 for int8/nbits8, fp32 for fp32; the "
+                   "traced exporters: int8 or fp32 as the decoder].")
+@click.option("--block-size", type=int, default=None,
+              help="Weights per scale along K for nbits4/nbits8 and the int4 embedding (power of 2, >= 16) "
+                   "[default: 32].")
+@click.option("--quantize", type=click.Choice(["int8", "fp32"]), default=None,
+              help="Older spelling: int8 = --weights int8, fp32 = --weights fp32.")
+@click.option("--int8-method", type=click.Choice(["dynamic", "nbits8"]), default=None,
+              help="Older spelling: dynamic = --weights int8, nbits8 = --weights nbits8.")
 @click.option("--image-size", default="448x336", show_default=True,
               help="Model input WIDTHxHEIGHT in pixels (multiples of 28); the vision graph serves only it.")
 @click.option("--opset", type=click.IntRange(14, 21), default=17, show_default=True, help="ONNX opset.")
 @click.option("--actions", type=click.Path(dir_okay=False), default=None,
               help="actions.json naming the checkpoint's action tokens (default: the 43-token vocabulary).")
-@click.option("--exporter", type=click.Choice(["auto", "torchscript", "dynamo"]), default="auto",
-              show_default=True, help="torch.onnx exporter; auto: torchscript up to 1 GiB of weights, "
-                                      "dynamo (slower, far less RAM) above.")
-@click.option("--int8-method", type=click.Choice(["dynamic", "nbits8"]), default="dynamic", show_default=True,
-              help="Decoder int8: dynamic (MatMulInteger, activations int8 per tensor) or nbits8 "
-                   "(MatMulNBits, 8-bit weights in blocks of 32; closer to fp32; check its speed on the "
-                   "device's CPU).")
+@click.option("--exporter", type=click.Choice(["auto", "streamed", "torchscript", "dynamo"]), default="auto",
+              show_default=True,
+              help="auto = streamed: embed/decoder written node by node from the safetensors, memory "
+                   "independent of the model size (7B in < 8 GiB). torchscript/dynamo: the whole model "
+                   "loaded in fp32 and traced with torch.onnx.export (kept for comparison; ~100 GiB for 7B).")
 @click.option("--force", is_flag=True, help="Replace an existing bundle at --out.")
 @click.option("--threads", type=int, default=1, show_default=True, help="torch threads for the export.")
-def build(model_dir: str, out: str, quantize: str, image_size: str, opset: int, actions: str | None,
-          exporter: str, int8_method: str, force: bool, threads: int) -> None:
+def build(model_dir: str, out: str, weights: str | None, embed: str | None, block_size: int | None,
+          quantize: str | None, int8_method: str | None, image_size: str, opset: int, actions: str | None,
+          exporter: str, force: bool, threads: int) -> None:
     """Export a checkpoint to a bundle: vision/embed/decoder ONNX, lm_head, tokenizer, settings, manifest."""
+    require_build_side("build")
     from export.onnx_export import ExportError, build_bundle, parse_image_size
+    from export.stream_export import build_bundle_streamed
 
+    fmt_name = resolve_weights(weights, quantize, int8_method)
+    traced = exporter in ("torchscript", "dynamo")
+    if traced and fmt_name not in TRACED_WEIGHTS:
+        raise click.UsageError(f"--exporter {exporter} writes {'/'.join(TRACED_WEIGHTS)} weights, not "
+                               f"{fmt_name}; use --exporter streamed (the default) for {fmt_name}")
+    if traced and (embed is not None or block_size is not None):
+        raise click.UsageError(f"--embed and --block-size need the streamed exporter; drop them or "
+                               f"use --exporter streamed (the default), not {exporter}")
     try:
         size = parse_image_size(image_size)
         _threads(threads)
-        build_bundle(model_dir, out, quantize=quantize, image_size=size, opset=opset, force=force,
-                     actions=actions, exporter=exporter, int8_method=int8_method, progress=click.echo)
+        if traced:
+            build_bundle(model_dir, out, quantize="fp32" if fmt_name == "fp32" else "int8", image_size=size,
+                         opset=opset, force=force, actions=actions, exporter=exporter,
+                         int8_method="nbits8" if fmt_name == "nbits8" else "dynamic", progress=click.echo)
+        else:
+            build_bundle_streamed(model_dir, out, weights=fmt_name, embed=embed, block_size=block_size or 32,
+                                  image_size=size, opset=opset, force=force, actions=actions,
+                                  progress=click.echo)
     except (ExportError, ValueError, OSError) as exc:
         raise click.ClickException(str(exc)) from exc
 
@@ -68,7 +136,7 @@ def build(model_dir: str, out: str, quantize: str, image_size: str, opset: int, 
 @main.command("verify")
 @click.option("--model", "model_dir", required=True, type=click.Path(), help="Checkpoint directory.")
 @click.option("--bundle", "bundle_dir", required=True, type=click.Path(), help="Bundle directory.")
-@click.option("--n", "n_prompts", type=click.IntRange(1, 1000), default=20, show_default=True,
+@click.option("-n", "--n", "n_prompts", type=click.IntRange(1, 1000), default=20, show_default=True,
               help="How many synthetic image + instruction prompts.")
 @click.option("--steps", type=click.IntRange(1, 256), default=24, show_default=True,
               help="Greedy tokens generated per prompt.")
@@ -81,19 +149,68 @@ def build(model_dir: str, out: str, quantize: str, image_size: str, opset: int, 
 def verify(model_dir: str, bundle_dir: str, n_prompts: int, steps: int, max_diff: float,
            min_agreement: float, threads: int) -> None:
     """Compare a bundle with transformers on synthetic prompts; exit 1 when a threshold fails."""
+    require_build_side("verify")
     from edge.inference.bundle import BundleError
     from export.onnx_export import ExportError
-    from export.verify import verify_bundle
+    from export.verify import failure_hints, verify_bundle
 
     try:
         _threads(threads)
         report = verify_bundle(model_dir, bundle_dir, n_prompts=n_prompts, steps=steps, max_diff=max_diff,
-                               min_agreement=min_agreement, threads=threads)
+                               min_agreement=min_agreement, threads=threads, progress=click.echo)
     except (ExportError, BundleError, ValueError, OSError) as exc:
         raise click.ClickException(str(exc)) from exc
     click.echo(report.format())
     if not report.passed:
+        for hint in failure_hints(report):
+            click.echo(f"  what it means: {hint}")
         raise click.ClickException("verification failed: " + "; ".join(report.failures))
+
+
+@main.command("build-streamed", hidden=True)
+@click.option("--model", "model_dir", required=True, type=click.Path(),
+              help="Checkpoint directory (safetensors).")
+@click.option("--out", required=True, type=click.Path(), help="Bundle directory to create.")
+@click.option("--weights", type=click.Choice(["nbits4", "nbits8", "int8", "fp32"]), default="nbits4",
+              show_default=True, help="Decoder linear layers: MatMulNBits 4/8-bit, dynamic int8, or fp32.")
+@click.option("--embed", type=click.Choice(["int4", "int8", "fp32"]), default=None,
+              help="Embedding table format [default: int4 for nbits4, int8 for nbits8/int8, fp32 for fp32].")
+@click.option("--block-size", type=int, default=32, show_default=True,
+              help="Weights per scale along K for nbits4/nbits8 and the int4 embedding (power of 2, >= 16).")
+@click.option("--image-size", default="448x336", show_default=True,
+              help="Model input WIDTHxHEIGHT in pixels.")
+@click.option("--force", is_flag=True, help="Replace an existing bundle at --out.")
+@click.option("--threads", type=int, default=2, show_default=True, help="Threads for the vision trace.")
+def build_streamed(model_dir: str, out: str, weights: str, embed: str | None, block_size: int,
+                   image_size: str, force: bool, threads: int) -> None:
+    """Deprecated alias of `build --exporter streamed` (default --weights nbits4 here)."""
+    require_build_side("build-streamed")
+    from export.onnx_export import ExportError, parse_image_size
+    from export.stream_export import build_bundle_streamed
+
+    try:
+        _threads(threads)
+        build_bundle_streamed(model_dir, out, weights=weights, embed=embed, block_size=block_size,
+                              image_size=parse_image_size(image_size), force=force, progress=click.echo)
+    except (ExportError, ValueError, OSError) as exc:
+        raise click.ClickException(str(exc)) from exc
+
+
+@main.command("standin")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="New checkpoint directory.")
+@click.option("--size", type=click.Choice(["7b"]), default="7b", show_default=True)
+@click.option("--layers", type=click.IntRange(1, 200), default=None, help="Override the decoder layer count.")
+@click.option("--seed", type=int, default=0, show_default=True)
+def standin(out: str, size: str, layers: int | None, seed: int) -> None:
+    """Write a random bf16 Qwen2.5-VL-7B-shaped checkpoint tensor by tensor (16.6 GB; no model in RAM)."""
+    from export.standin import write_standin
+
+    try:
+        path = write_standin(out, size, seed, text={"num_hidden_layers": layers} if layers else None,
+                             progress=click.echo)
+    except (FileExistsError, ValueError, OSError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(f"wrote {size} stand-in checkpoint to {path}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -41,6 +41,7 @@ from typing import Any
 
 from edge.actions import DEFAULT_VOCABULARY, ActionVocabulary
 from edge.inference import bundle as fmt
+from export.checks import ExportError, check_output, check_replaceable, read_checkpoint_config, read_tokenizer
 
 DEFAULT_IMAGE_SIZE = (448, 336)  # width, height in pixels: 4:3 like most PTZ cameras, 192 image tokens
 DEFAULT_OPSET = 17
@@ -48,10 +49,6 @@ EXPORTERS = ("auto", "torchscript", "dynamo")
 AUTO_DYNAMO_BYTES = 1 << 30  # `auto` switches to the dynamo exporter above 1 GiB of weights
 
 Progress = Callable[[str], None]
-
-
-class ExportError(ValueError):
-    """The checkpoint or the output cannot be used: the message names it and the fix."""
 
 
 @dataclass
@@ -65,25 +62,6 @@ class Checkpoint:
 
 
 # ---------------------------------------------------------------------------- loading and checks
-def read_checkpoint_config(model_dir: str | Path) -> dict[str, Any]:
-    """The checkpoint's config.json, refusing anything that is not a Qwen2.5-VL checkpoint."""
-    root = Path(model_dir)
-    cpath = root / "config.json"
-    if not root.is_dir():
-        raise ExportError(f"{root}: no such checkpoint directory")
-    if not cpath.is_file():
-        raise ExportError(f"{root}: no config.json; expected a Hugging Face Qwen2.5-VL checkpoint directory "
-                          f"(make a test one with `eyevla-export tiny --out DIR`)")
-    try:
-        config = json.loads(cpath.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ExportError(f"{cpath}: not valid JSON ({exc})") from exc
-    if config.get("model_type") != "qwen2_5_vl":
-        raise ExportError(f"{cpath}: model_type is {config.get('model_type')!r}, not 'qwen2_5_vl'; "
-                          f"eyevla-export exports Qwen2.5-VL (EyeVLA) checkpoints only")
-    return config
-
-
 def read_image_settings(model_dir: str | Path) -> dict[str, Any]:
     """Image mean/std, patch, merge, temporal patch and min/max pixels from preprocessor_config.json."""
     from export.tiny import QWEN_IMAGE_MEAN, QWEN_IMAGE_STD, QWEN_MAX_PIXELS, QWEN_MIN_PIXELS
@@ -264,7 +242,7 @@ def choose_exporter(model, exporter: str = "auto") -> str:
 
 def _torch_export(module, args: tuple, path: Path, input_names: list[str], output_names: list[str],
                   dynamic_axes: dict[str, dict[int, str]], opset: int, exporter: str = "torchscript",
-                  n_named: int | None = None) -> int:
+                  n_named: int | None = None, progress: Progress | None = None) -> int:
     """torch.onnx.export of `module(*args)` into `path`; returns the opset used.
 
     torchscript: a graph under protobuf's 2 GiB limit is one file; above it the exporter writes one
@@ -297,7 +275,7 @@ def _torch_export(module, args: tuple, path: Path, input_names: list[str], outpu
                               dynamic_axes=dynamic_axes, opset_version=opset, dynamo=False,
                               do_constant_folding=True)
         if any(p.name != raw.name for p in work.iterdir()):
-            consolidate_external_data(raw, path)
+            consolidate_external_data(raw, path, delete_sources=True, progress=progress)
         else:
             os.replace(raw, path)
         return opset
@@ -305,45 +283,59 @@ def _torch_export(module, args: tuple, path: Path, input_names: list[str], outpu
         shutil.rmtree(work, ignore_errors=True)
 
 
-def consolidate_external_data(src: Path, dst: Path, chunk_bytes: int = 1 << 24) -> None:
+def consolidate_external_data(src: Path, dst: Path, chunk_bytes: int = 1 << 24, delete_sources: bool = False,
+                              progress: Progress | None = None) -> None:
     """Rewrite the ONNX model `src` (external data in any files next to it) as `dst` + `dst.name`.data.
 
     Tensor bytes are copied in 16 MiB chunks, so memory stays at the size of the graph structure,
-    not of the weights (a 7B decoder's weights are tens of GB).
+    not of the weights (a 7B decoder's weights are tens of GB). delete_sources: remove each source
+    file once its last tensor is copied, so the disk holds the weights ~once, not twice (the 7B
+    vision tower: 2.7 GB in one file per tensor from torchscript).
     """
     import onnx
     from onnx.external_data_helper import _get_all_tensors, uses_external_data
 
+    from export.progress import Meter
+
     proto = onnx.load(str(src), load_external_data=False)
     data_name = dst.name + ".data"
+    tensors = [t for t in _get_all_tensors(proto) if uses_external_data(t)]
+    infos = [{e.key: e.value for e in t.external_data} for t in tensors]
+    uses: dict[str, int] = {}
+    for info in infos:
+        uses[info["location"]] = uses.get(info["location"], 0) + 1
+    total = sum((src.parent / loc).stat().st_size for loc in uses)
+    meter = Meter(dst.name, len(tensors), total, progress or (lambda _msg: None), every=5.0)
     offset = 0
     with open(dst.parent / data_name, "wb") as out:
-        for tensor in _get_all_tensors(proto):
-            if not uses_external_data(tensor):
-                continue
-            info = {e.key: e.value for e in tensor.external_data}
+        for n, (tensor, info) in enumerate(zip(tensors, infos, strict=True), 1):
+            source = src.parent / info["location"]
             start = int(info.get("offset", 0))
             length = int(info["length"]) if "length" in info else None
-            with open(src.parent / info["location"], "rb") as fh:
+            with open(source, "rb") as fh:
                 fh.seek(start)
                 left = length if length is not None else (os.fstat(fh.fileno()).st_size - start)
                 size = left
                 while left > 0:
                     block = fh.read(min(chunk_bytes, left))
                     if not block:
-                        raise ExportError(f"{src.parent / info['location']}: ends early; export again")
+                        raise ExportError(f"{source}: ends early; export again")
                     out.write(block)
                     left -= len(block)
+            uses[info["location"]] -= 1
+            if delete_sources and not uses[info["location"]] and source != src:
+                source.unlink()
             del tensor.external_data[:]  # (onnx's set_external_data insists on raw_data in memory)
             for key, value in (("location", data_name), ("offset", str(offset)), ("length", str(size))):
                 entry = tensor.external_data.add()
                 entry.key, entry.value = key, value
             offset += size
+            meter.update(n, min(offset, total))
     onnx.save_model(proto, str(dst))
 
 
 def export_vision(model, settings: fmt.PreprocessSettings, path: Path, opset: int = DEFAULT_OPSET,
-                  exporter: str = "torchscript") -> dict:
+                  exporter: str = "torchscript", progress: Progress | None = None) -> dict:
     """Write vision.onnx for the grid of `settings`; returns its I/O record for the manifest."""
     import torch
 
@@ -354,7 +346,8 @@ def export_vision(model, settings: fmt.PreprocessSettings, path: Path, opset: in
                           f"with the vision config {visual.patch_size}/{visual.spatial_merge_size}")
     module = VisionGraph(visual, settings.grid_thw).eval()
     pixel_values = torch.zeros(settings.n_patches, settings.patch_dim)
-    _torch_export(module, (pixel_values,), path, ["pixel_values"], ["image_features"], {}, opset, exporter)
+    _torch_export(module, (pixel_values,), path, ["pixel_values"], ["image_features"], {}, opset, exporter,
+                  progress=progress)
     hidden = model.config.text_config.hidden_size
     return {"inputs": {"pixel_values": ["float32", [settings.n_patches, settings.patch_dim]]},
             "outputs": {"image_features": ["float32", [settings.n_image_tokens, hidden]]},
@@ -429,27 +422,12 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def check_output(out_dir: Path, force: bool) -> None:
-    """Refuse an existing output (unless force) or an unwritable parent, before any slow work."""
-    if out_dir.exists() and not force:
-        raise ExportError(f"{out_dir} already exists; choose another --out or pass --force to replace it")
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ExportError(f"{out_dir} exists and is not a directory; remove it or choose another --out")
-    parent = out_dir.parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ExportError(f"cannot create {parent} for the bundle ({exc.strerror}); "
-                          f"choose another --out") from exc
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise ExportError(f"{parent} is not writable; choose another --out")
-
-
 def _publish(tmp: Path, out_dir: Path, force: bool) -> None:
-    """Rename the finished bundle into place (replacing an old one only when forced)."""
+    """Rename the finished bundle into place (replacing an old bundle only when forced)."""
     if out_dir.exists():
         if not force:
             raise ExportError(f"{out_dir} appeared during the export; not replacing it (use --force)")
+        check_replaceable(out_dir)  # again: it may have changed during the export
         old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
         os.replace(out_dir, old)
         os.replace(tmp, out_dir)
@@ -482,10 +460,14 @@ def build_bundle(model_dir: str | Path, out_dir: str | Path, *, quantize: str = 
     read_checkpoint_config(model_dir)
     # Cheap checks first, so a bad option fails before minutes of loading.
     settings = preprocess_settings(read_image_settings(model_dir), image_size)
-    vocabulary = ActionVocabulary.load(actions) if actions else None
+    vocabulary = ActionVocabulary.load(actions) if actions else _checkpoint_vocabulary(Path(model_dir))
+    if checkpoint is None:  # tokenizer.json alone answers these in a second, before a multi-GB load
+        quick = read_tokenizer(model_dir)
+        find_action_vocabulary(quick, vocabulary)
+        special_token_ids(quick)
     t0 = time.perf_counter()
     ckpt = checkpoint or load_checkpoint(model_dir)
-    vocabulary = find_action_vocabulary(ckpt.tokenizer, vocabulary or _checkpoint_vocabulary(ckpt.path))
+    vocabulary = find_action_vocabulary(ckpt.tokenizer, vocabulary)
     ids = special_token_ids(ckpt.tokenizer)
     rows = int(ckpt.model.lm_head.weight.shape[0])
     vocab = ckpt.tokenizer.get_vocab()

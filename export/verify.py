@@ -19,6 +19,7 @@ parity is worse than `max_diff`, fp32 greedy tokens differ, or the bbox + action
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -302,11 +303,17 @@ def make_grammar(bundle: fmt.Bundle):
 
 def verify_bundle(model_dir: str | Path, bundle_dir: str | Path, *, n_prompts: int = 20, steps: int = 24,
                   decode_steps: int = 4, max_diff: float = 1e-4, min_agreement: float = 0.9,
-                  threads: int = 1, checkpoint=None) -> VerifyReport:
-    """Run `n_prompts` synthetic prompts through the checkpoint and the bundle; see the module doc."""
+                  threads: int = 1, checkpoint=None, progress=None) -> VerifyReport:
+    """Run `n_prompts` synthetic prompts through the checkpoint and the bundle; see the module doc.
+
+    `progress(line)`, when given, hears of the load and of each prompt as it finishes (a real
+    checkpoint takes minutes).
+    """
     from export.onnx_export import load_checkpoint
 
+    say = progress or (lambda _line: None)
     bundle = fmt.Bundle.load(bundle_dir)
+    say(f"loading {model_dir} ...")
     ckpt = checkpoint or load_checkpoint(model_dir)
     model, tokenizer = ckpt.model, ckpt.tokenizer
     if int(model.lm_head.weight.shape[0]) != bundle.text.vocab_size:
@@ -319,6 +326,7 @@ def verify_bundle(model_dir: str | Path, bundle_dir: str | Path, *, n_prompts: i
     same_prompts = same_tokens = total_tokens = same_grammar = 0
     s = bundle.preprocess
     for i in range(n_prompts):
+        t_prompt = time.perf_counter()
         image = synthetic_image(i, s.width, s.height)
         instruction = INSTRUCTIONS[i % len(INSTRUCTIONS)]
         prompt = make_prompt(bundle, tokenizer, image, instruction)
@@ -335,6 +343,9 @@ def verify_bundle(model_dir: str | Path, bundle_dir: str | Path, *, n_prompts: i
         else:
             got_g = _parse_or_none(grammar, ort_greedy(ort_model, prompt, GRAMMAR_MAX_TOKENS, grammar))
         same_grammar += ref_g == got_g
+        say(f"[{i + 1}/{n_prompts}] {instruction!r}: greedy tokens {'same' if ref == got else 'differ'}, "
+            f"bbox + action {'same' if ref_g == got_g else 'differ'} "
+            f"({time.perf_counter() - t_prompt:.1f} s)")
     report.greedy_prompt_agreement = same_prompts / n_prompts
     report.greedy_token_agreement = same_tokens / max(total_tokens, 1)
     report.grammar_agreement = same_grammar / n_prompts
@@ -351,6 +362,25 @@ def verify_bundle(model_dir: str | Path, bundle_dir: str | Path, *, n_prompts: i
             report.failures.append(f"fp32 greedy tokens differ on {1 - report.greedy_prompt_agreement:.0%} "
                                    f"of prompts")
     return report
+
+
+def failure_hints(report: VerifyReport) -> list[str]:
+    """What each failed threshold means and what to try, one line each."""
+    hints = []
+    text = " ".join(report.failures)
+    if "agreement" in text:
+        hints.append("bbox + action: the bundle decides differently from transformers on some prompts; for "
+                     "int8/nbits4 try `eyevla-export build --weights nbits8` (or --weights fp32) and "
+                     "verify again; a random-weight checkpoint has near-tie logits, so some disagreement "
+                     "is normal")
+    if "max abs diff" in text:
+        hints.append("graph diff: an fp32 graph computes something else than PyTorch; rebuild with "
+                     "another --exporter (streamed/torchscript/dynamo) and compare; report it with the "
+                     "manifest's versions")
+    if "greedy tokens differ" in text:
+        hints.append("greedy tokens: near-tie logits flip a free-text token; it matters only if "
+                     "bbox + action disagree too")
+    return hints
 
 
 def _device_decoder(bundle_dir, threads: int):

@@ -47,7 +47,7 @@ def open_grbl_mount(url: str, limits: SoftLimits | None = None, **opts: Any) -> 
 
     if not url.startswith("sim://"):
         return GrblMount.open(url, limits=limits, **opts)
-    from firmware_bridge.mock.grbl_sim import simulator_from_query
+    from firmware_bridge.mock.grbl_query import simulator_from_query
 
     query = urllib.parse.parse_qs(urllib.parse.urlsplit(url).query, keep_blank_values=True)
     simulator = simulator_from_query(query).start()

@@ -54,8 +54,8 @@ class NotHomedError(MountError):
         names = ", ".join(axes)
         where = f" on {port}" if port else ""
         super().__init__(
-            f"axis {names}{where} is not homed: home first "
-            f"(Mount.home(), or --home on `eyevla-edge jog/move`)",
+            f"axis {names}{where} is not homed: home first (`eyevla-edge home --port {port or 'PORT'}`, "
+            f"--home on `eyevla-edge jog/move`, or POST /v1/home to the daemon)",
             port=port,
         )
         self.axes = tuple(axes)
@@ -84,6 +84,10 @@ class HomingError(FirmwareAlarm):
 
 class ConnectionLost(MountError):
     """The serial link went away. No position is reported as current after this."""
+
+
+class PortBusy(ConnectionLost):
+    """Another program holds the serial port (an exclusive lock): the message names it and the fix."""
 
 
 class MountTimeout(MountError, TimeoutError):

@@ -35,17 +35,23 @@ def bench(queries: int = 300) -> None:  # pragma: no cover - prints figures, ass
             )
 
 
-def main() -> None:  # pragma: no cover - manual use
+def main(argv: list[str] | None = None) -> None:  # pragma: no cover - manual use
     """`python -m firmware_bridge.modbus_sim [rtu|tcp]` serves simulated drives until Ctrl-C;
     `python -m firmware_bridge.modbus_sim bench` prints status-query round-trip times."""
-    import sys
+    import argparse
 
-    arg = sys.argv[1] if len(sys.argv) > 1 else "rtu"
-    if arg == "bench":
+    parser = argparse.ArgumentParser(
+        prog="python -m firmware_bridge.modbus_sim",
+        description="Serve simulated Modbus drives (rtu: on a pty, tcp: on 127.0.0.1) until Ctrl-C, or "
+                    "print the status round-trip times (bench).")
+    parser.add_argument("mode", nargs="?", default="rtu", choices=("rtu", "tcp", "bench"),
+                        help="rtu (default), tcp or bench")
+    mode = parser.parse_args(argv).mode
+    if mode == "bench":
         bench()
         return
     with DriveSimulator() as sim:
-        print(f"simulated drives serving on {sim.start(arg)} (Ctrl-C to stop)", flush=True)
+        print(f"simulated drives serving on {sim.start(mode)} (Ctrl-C to stop)", flush=True)
         try:
             while True:
                 time.sleep(1.0)

@@ -21,10 +21,12 @@ import abc
 import enum
 import math
 import threading
+import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from firmware_bridge.deadlines import Deadline, MotionEstimate
 from firmware_bridge.errors import (
     ConnectionLost,
     FirmwareAlarm,
@@ -36,16 +38,19 @@ from firmware_bridge.errors import (
     MountTimeout,
     NoResponse,
     NotHomedError,
+    PortBusy,
 )
 
 __all__ = [
     "AXES",
     "AxisLimits",
     "ConnectionLost",
+    "Deadline",
     "FirmwareAlarm",
     "FirmwareError",
     "HomingError",
     "LimitError",
+    "MotionEstimate",
     "Mount",
     "MountConfigError",
     "MountError",
@@ -55,6 +60,7 @@ __all__ = [
     "MoveResult",
     "NoResponse",
     "NotHomedError",
+    "PortBusy",
     "Pose",
     "SoftLimits",
 ]
@@ -241,11 +247,13 @@ class MountStatus:
 @dataclass(frozen=True)
 class MoveResult:
     """What a move did: the checked target sent to the firmware, which axes were clamped (one
-    human-readable note each, empty when none), and the final pose when the move was waited on."""
+    human-readable note each, empty when none), the final pose when the move was waited on, and
+    the deadline for its wait (derived from the firmware's settings unless a timeout was given)."""
 
     target: Pose
     clamped: tuple[str, ...] = ()
     pose: Pose | None = None
+    deadline: float | None = None
 
 
 class Mount(abc.ABC):
@@ -260,6 +268,7 @@ class Mount(abc.ABC):
         self._limits = limits if limits is not None else SoftLimits()
         self._homed: dict[str, bool] = dict.fromkeys(AXES, False)
         self._lock = threading.RLock()
+        self.home_pose = Pose()  # where `home()` leaves the mount (each axis clamped into the limits)
 
     # ---- limits and homing flags -------------------------------------------------------------
     @property
@@ -309,8 +318,15 @@ class Mount(abc.ABC):
         return MoveResult(target=target, clamped=tuple(notes))
 
     # ---- commands --------------------------------------------------------------------------------
-    def home(self, axes: Iterable[str] | None = None, *, timeout: float = 60.0) -> Pose:
-        """Run the homing cycle for `axes` (all when None); blocks until done. Returns the pose."""
+    def home(self, axes: Iterable[str] | None = None, *, timeout: float | None = None,
+             to_home_pose: bool = True) -> Pose:
+        """Run the homing cycle for `axes` (all when None), then move those axes to `home_pose`
+        (each clamped into its soft limits: the switches, where the cycle ends, lie outside them);
+        blocks until done. `timeout` (seconds) bounds both together; None gives the cycle
+        `homing_deadline(axes)` and the move its own derived deadline. Returns the pose.
+
+        to_home_pose=False stays where the cycle ended (at the switch's pull-off), outside the soft
+        limits; only a caller that deliberately works at the switches wants that."""
         if axes is None:
             names = list(AXES)
         else:
@@ -321,7 +337,12 @@ class Mount(abc.ABC):
         if not names:
             raise MountConfigError("home: no axes given: pass None for all, or some of pan, tilt, zoom")
         with self._lock:
-            self._home_axes(names, timeout)
+            started = time.monotonic()
+            self._home_axes(names, self.homing_deadline(names) if timeout is None else timeout)
+            if to_home_pose:
+                inside = {a: self._limits.axis(a).clamp(self.home_pose.value(a)) for a in names}
+                left = None if timeout is None else max(timeout - (time.monotonic() - started), 1.0)
+                self.move_to(**inside, timeout=left)
         return self.position()
 
     def move_to(
@@ -332,18 +353,19 @@ class Mount(abc.ABC):
         *,
         clamp: bool = False,
         wait: bool = True,
-        timeout: float = 30.0,
+        timeout: float | None = None,
     ) -> MoveResult:
         """Move to an absolute pose (degrees, degrees, zoom units); None keeps an axis where it is.
 
-        Blocks until idle (or `timeout` s, `MountTimeout`) unless wait=False; then call `wait_idle`.
+        Blocks until idle (or `timeout` s, `MountTimeout`) unless wait=False; then call `wait_idle`
+        with the result's `deadline`. timeout None: the move's `move_deadline`.
         """
         requested = {"pan": pan, "tilt": tilt, "zoom": zoom}
         with self._lock:
             moving = [a for a in AXES if requested[a] is not None]
-            current = self.position() if len(moving) < len(AXES) else Pose()
+            current = self.position() if len(moving) < len(AXES) else None
             target = Pose(*(float(v) if v is not None else current.value(a) for a, v in requested.items()))
-            return self._execute(target, moving, clamp=clamp, wait=wait, timeout=timeout)
+            return self._execute(target, moving, clamp=clamp, wait=wait, timeout=timeout, start=current)
 
     def move_by(
         self,
@@ -353,7 +375,7 @@ class Mount(abc.ABC):
         *,
         clamp: bool = False,
         wait: bool = True,
-        timeout: float = 30.0,
+        timeout: float | None = None,
     ) -> MoveResult:
         """Move relative to the current position (degrees, degrees, zoom units); zero axes stay.
 
@@ -367,17 +389,38 @@ class Mount(abc.ABC):
             current = self.position()
             moving = [a for a in AXES if deltas[a] != 0.0]
             target = Pose(*(current.value(a) + deltas[a] for a in AXES))
-            return self._execute(target, moving, clamp=clamp, wait=wait, timeout=timeout)
+            return self._execute(target, moving, clamp=clamp, wait=wait, timeout=timeout, start=current)
 
     def _execute(
-        self, target: Pose, moving: list[str], *, clamp: bool, wait: bool, timeout: float
+        self, target: Pose, moving: list[str], *, clamp: bool, wait: bool, timeout: float | None,
+        start: Pose | None = None,
     ) -> MoveResult:
         checked = self.check_target(target, moving=moving, clamp=clamp)
         if not moving:
             return MoveResult(target=checked.target, pose=self.position() if wait else None)
+        deadline = self.move_deadline(checked.target, start) if timeout is None else timeout
         self._move_to_checked(checked.target, moving)
-        pose = self.wait_idle(timeout) if wait else None
-        return MoveResult(target=checked.target, clamped=checked.clamped, pose=pose)
+        pose = self.wait_idle(deadline) if wait else None
+        return MoveResult(target=checked.target, clamped=checked.clamped, pose=pose, deadline=deadline)
+
+    # ---- how long motion takes (the deadlines of every wait) -------------------------------------
+    def motion_estimate(self, target: Pose, start: Pose | None = None) -> MotionEstimate | None:
+        """How long a move from `start` (None: the current pose) to `target` takes by the firmware's
+        rates and accelerations. None when this backend cannot tell; backends override it."""
+        return None
+
+    def homing_estimate(self, axes: Iterable[str] | None = None) -> MotionEstimate | None:
+        """The longest `home(axes)` (all when None) takes by the firmware's settings: the cycle
+        with a full search for each switch, then the move to `home_pose`. None when unknown."""
+        return None
+
+    def move_deadline(self, target: Pose, start: Pose | None = None) -> Deadline:
+        """The deadline for a move's wait: `motion_estimate` with its margin (see `Deadline`)."""
+        return Deadline(self.motion_estimate(target, start))
+
+    def homing_deadline(self, axes: Iterable[str] | None = None) -> Deadline:
+        """The deadline for `home(axes)`: `homing_estimate` with its margin."""
+        return Deadline(self.homing_estimate(axes))
 
     def hold(self) -> None:
         """Pause motion (decelerate, keep the queued move); `resume()` continues it. Optional."""

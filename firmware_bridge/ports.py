@@ -1,6 +1,7 @@
 """Finding serial ports: what is plugged in, with stable `/dev/serial/by-id/...` names.
 
-Used by `eyevla-edge find-port`. Opening a port by URL is `open_mount(url)` (see connect.py).
+Used by `eyevla-edge find-port`. Opening a port by URL is `open_mount(url)` (see connect.py); when
+another program holds a port, `port_holders` / `busy_message` say which.
 """
 
 from __future__ import annotations
@@ -57,3 +58,78 @@ def describe_ports(ports: list[PortInfo]) -> str:
     return "\n".join(
         "  ".join(cell.ljust(widths[i]) if i < 3 else cell for i, cell in enumerate(r)).rstrip() for r in rows
     )
+
+
+def port_holders(path: str) -> list[tuple[int, str]]:
+    """(pid, command line) of every process with `path` open, from /proc (Linux; only the processes
+    this user may inspect: run as root or as the service user to see the daemon)."""
+    try:
+        target = os.path.realpath(path)
+    except (OSError, ValueError):
+        return []
+    holders = []
+    for fd_dir in glob.glob("/proc/[0-9]*/fd"):
+        pid = int(fd_dir.split("/")[2])
+        if pid == os.getpid():
+            continue
+        try:
+            fds = os.listdir(fd_dir)
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                if os.path.realpath(os.path.join(fd_dir, fd)) == target:
+                    holders.append((pid, _cmdline(pid)))
+                    break
+            except OSError:
+                continue
+    return sorted(holders)
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode("utf-8", "replace").strip() or "?"
+    except OSError:
+        return "?"
+
+
+def busy_message(path: str) -> str:
+    """Why `path` cannot be opened exclusively, naming the holder and the fix."""
+    holders = port_holders(path)
+    who = ", ".join(f"pid {pid} ({cmd[:80]})" for pid, cmd in holders) or "another program"
+    daemon = any("eyevla-edge run" in cmd or "edge.cli run" in cmd for _, cmd in holders)
+    fix = (
+        "the eyevla-edge daemon owns the mount: drive it through its API (eyevla-edge look, "
+        "curl -X POST localhost:8765/v1/move ...) or stop it first (sudo systemctl stop eyevla-edge)"
+        if daemon
+        else "close that program first (two programs on one port eat each other's replies)"
+    )
+    return f"{path} is held by {who}: {fix}"
+
+
+def permission_hint(path: str, user: str | None = None) -> str:
+    """Why opening `path` gave EACCES, naming the group that owns the device node and the fix.
+
+    For the serial open's PermissionError: the node's group (`dialout` on Ubuntu, `uucp` elsewhere,
+    whatever `stat` says), `usermod -aG` for a login user, SupplementaryGroups= for the service.
+    """
+    import grp
+    import pwd
+
+    try:
+        gid = os.stat(path).st_gid
+    except OSError:
+        return f"permission denied opening {path}"
+    try:
+        group = grp.getgrgid(gid).gr_name
+    except KeyError:
+        group = str(gid)
+    if user is None:
+        try:
+            user = pwd.getpwuid(os.geteuid()).pw_name
+        except KeyError:
+            user = "$USER"
+    return (f"permission denied opening {path}: it belongs to group {group!r}; add {user} to it "
+            f"(sudo usermod -aG {group} {user}, then log in again) or, for the service, "
+            f"SupplementaryGroups={group} in its unit")

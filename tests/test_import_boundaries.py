@@ -6,7 +6,8 @@ live check in a fresh interpreter:
   optimum, onnx, `export`), and `firmware_bridge/` never imports `edge`;
 - each layer of `edge/` and of `firmware_bridge/` imports only the layers below it (`LAYERS`): no
   backend imports a mock or a factory, no base module imports its children;
-- no two modules of the project import each other, directly or round a circle.
+- no two modules of the project import each other, directly or round a circle;
+- no module is longer than `MAX_MODULE_LINES` (split it along its seams instead).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("edge", "firmware_bridge", "export")
+MAX_MODULE_LINES = 600
 FORBIDDEN = {
     "edge": {"torch", "transformers", "optimum", "export", "onnx", "onnxscript"},
     "firmware_bridge": {"torch", "transformers", "optimum", "export", "onnx", "onnxscript", "edge"},
@@ -28,7 +30,7 @@ FORBIDDEN = {
 # What each layer may import from the project besides itself; an entry allows that module and every
 # module under it. A layer is a subpackage or a module; a module belongs to its longest layer name.
 CORE = {"edge.actions", "edge.geometry", "edge.frames"}
-FW_BASE = {"firmware_bridge.errors", "firmware_bridge.mount"}
+FW_BASE = {"firmware_bridge.errors", "firmware_bridge.deadlines", "firmware_bridge.mount"}
 LAYERS: dict[str, set[str]] = {
     # edge/: core, then inference / sim / camera / calibration, then daemon, then the CLI on top
     "edge.actions": set(),
@@ -39,14 +41,17 @@ LAYERS: dict[str, set[str]] = {
     "edge.camera": CORE | {"edge.sim"},
     "edge.calibration": CORE | {"firmware_bridge"},
     "edge.daemon": CORE | {"edge.inference", "edge.camera", "edge.calibration", "firmware_bridge"},
+    "edge.eval": CORE | {"edge.inference", "edge.camera", "edge.sim", "edge.calibration", "edge.daemon",
+                         "firmware_bridge"},
     "edge.cli": CORE | {"edge.inference", "edge.camera", "edge.sim", "edge.calibration", "edge.daemon",
-                        "firmware_bridge"},
+                        "edge.eval", "firmware_bridge"},
     # firmware_bridge/: errors and the Mount interface, the backends, the mocks, then the factories
     "firmware_bridge.errors": set(),
     "firmware_bridge.ports": set(),
-    "firmware_bridge.mount": {"firmware_bridge.errors"},
-    "firmware_bridge.grbl": FW_BASE,
-    "firmware_bridge.modbus": FW_BASE,
+    "firmware_bridge.deadlines": {"firmware_bridge.errors"},
+    "firmware_bridge.mount": {"firmware_bridge.errors", "firmware_bridge.deadlines"},
+    "firmware_bridge.grbl": FW_BASE | {"firmware_bridge.ports"},
+    "firmware_bridge.modbus": FW_BASE | {"firmware_bridge.ports"},
     "firmware_bridge.mock": FW_BASE | {"firmware_bridge.grbl.protocol", "firmware_bridge.modbus.profile"},
     "firmware_bridge.connect": FW_BASE | {"firmware_bridge.grbl", "firmware_bridge.modbus",
                                           "firmware_bridge.mock"},
@@ -156,6 +161,12 @@ def test_no_import_circle():
     graph = {m: {n for n in deps if not n.startswith(m + ".")} for m, deps in _project_graph().items()}
     cycle = _find_cycle(graph)
     assert cycle is None, "import circle: " + " -> ".join(cycle or [])
+
+
+def test_no_module_is_too_long():
+    long = {m: n for m, p in _modules().items() if (n := len(p.read_text(encoding="utf-8").splitlines()))
+            > MAX_MODULE_LINES}
+    assert not long, f"modules over {MAX_MODULE_LINES} lines (split them along their seams): {long}"
 
 
 def test_the_checks_see_lazy_imports_and_circles(tmp_path):

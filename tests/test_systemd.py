@@ -53,7 +53,8 @@ def test_unit_has_the_settings_the_daemon_relies_on():
     assert set(s["SupplementaryGroups"][0].split()) == {"dialout", "video"}
     assert s["DevicePolicy"] == ["closed"]
     # class grants survive a replug; path grants would not
-    assert {v.split()[0] for v in s["DeviceAllow"]} == {"char-ttyUSB", "char-ttyACM", "char-video4linux"}
+    assert {v.split()[0] for v in s["DeviceAllow"]} == {"char-ttyUSB", "char-ttyACM", "char-ttyS",
+                                                        "char-ttyTHS", "char-video4linux"}
     assert s["StateDirectory"] == ["eyevla"] and s["ConfigurationDirectory"] == ["eyevla"]
     assert "WatchdogSec" in s
     for off in ("PrivateDevices", "PrivateUsers", "MemoryDenyWriteExecute"):
@@ -84,3 +85,32 @@ def test_configparser_reads_the_unit():
     cp = configparser.ConfigParser(strict=False, interpolation=None)
     cp.read_string(UNIT.read_text().replace("=\n", "= \n"))
     assert cp.has_section("Service") and cp.has_section("Install")
+
+
+# ---------------------------------------------------------------------- issue 12 §3: real hardware
+def test_a_slow_mount_never_fails_the_unit_for_good():
+    s = unit_settings()
+    assert s["StartLimitIntervalSec"] == ["0"] and "StartLimitBurst" not in s  # restarts never run out
+    assert s["Restart"] == ["on-failure"] and int(s["RestartSec"][0]) >= 5
+    exec_start = s["ExecStart"][0].split()
+    wait = int(exec_start[exec_start.index("--wait-for-port") + 1])
+    assert wait >= 60  # the daemon waits for /dev/eyevla-mount, saying so in STATUS=
+    assert int(s["TimeoutStartSec"][0]) > wait + 120  # and the wait leaves time for homing and warm-up
+
+
+def test_the_serial_classes_of_a_jetson_and_a_nuc_are_granted():
+    grants = {v.split()[0]: v.split()[1] for v in unit_settings()["DeviceAllow"]}
+    for cls in ("char-ttyUSB", "char-ttyACM", "char-ttyS", "char-ttyTHS", "char-video4linux"):
+        assert grants.get(cls) == "rw", cls
+
+
+def test_private_tmp_is_off_for_the_argus_socket_and_says_why():
+    s = unit_settings()
+    assert s.get("PrivateTmp", ["no"]) == ["no"]  # nvarguscamerasrc needs the host's /tmp/argus_socket
+    assert "/tmp/argus_socket" in UNIT.read_text()
+
+
+def test_the_unit_waits_for_the_network_for_rtsp_cameras():
+    s = unit_settings()
+    assert "network-online.target" in s["Wants"][0].split()
+    assert "network-online.target" in s["After"][0].split()

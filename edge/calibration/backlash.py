@@ -22,7 +22,7 @@ def measure_backlash(ctx: Context, start: tuple[float, float], focal_px: tuple[f
     s = ctx.settings
     ctx.move_to(start[0], start[1], ctx.mount.limits.zoom.min)
     result = {}
-    spread = 0.0
+    spread = sigma = 0.0
     for axis, f_px in zip(("pan", "tilt"), focal_px, strict=True):
         target = start[0] if axis == "pan" else start[1]
         values = []
@@ -41,7 +41,12 @@ def measure_backlash(ctx: Context, start: tuple[float, float], focal_px: tuple[f
             values.append(abs(math.degrees(math.atan(d_px / f_px))))
         result[axis] = float(np.mean(values))
         spread = max(spread, float(np.ptp(values)))
+        # the standard error of the mean; with a single repeat, half a pixel at this focal length
+        one_px = math.degrees(math.atan(0.5 / f_px))
+        sem = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else one_px
+        sem = max(sem, 0.2 * one_px)  # repeats that agree exactly still carry the shift's ~0.1 px
+        sigma = max(sigma, sem)
         ctx.progress(
             f"  {axis}: backlash {result[axis]:.3f} deg ({len(values)} repeats, spread {np.ptp(values):.3f})"
         )
-    return Backlash(result["pan"], result["tilt"], spread)
+    return Backlash(result["pan"], result["tilt"], spread, sigma)

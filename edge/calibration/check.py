@@ -42,7 +42,7 @@ def move_optics_to(
     backlash: Mapping[str, float] | None = None,
     *,
     preload_deg: float = 2.0,
-    timeout: float = 60.0,
+    timeout: float | None = None,
 ) -> None:
     """Move so that the optics, not only the motors, end at (pan, tilt) degrees.
 

@@ -12,7 +12,10 @@ geometry action source (`camera`, a `CameraModel.to_dict()`), the mount (`soft_l
       "soft_limits": {"pan": {"min": -160, "max": 160}, "tilt": {...}, "zoom": {...}},
       "travel": {"pan": {"min": ..., "max": ...}, ...},       # usable travel before the margin
       "backlash": {"pan_deg": 0.3, "tilt_deg": 0.2},
-      "measurements": {"hfov_deg": {"value": 58.1, "residual": 0.01, "unit": "deg", "samples": 7}, ...},
+      "measurements": {"hfov_deg": {"value": 58.1, "residual": 0.01, "unit": "deg", "samples": 7,
+                                    "uncertainty": 0.02}, ...},   # uncertainty: 1-sigma, optional
+      "methods": {"fov": {"method": "...", ...}, "zoom": {"method": "...", "measured_to_units": 310,
+                  "extended_to_units": 400, "extension": "...", "steps_units": [...]}, ...},
       "zoom_samples": [{"zoom_units": 2, "magnification": 1.02, "fitted": 1.02, "step_scale": 1.0,
                         "residual_px": 0.0}, ...],
       "sweep_samples": [{"axis": "pan", "offset_deg": -3, "shift_px": -27.1, "residual_px": 0.01}, ...],
@@ -57,9 +60,13 @@ class Measurement:
     residual: float
     unit: str
     samples: int = 1
+    uncertainty: float | None = None  # the stated 1-sigma uncertainty of `value` (same unit), if known
 
     def to_dict(self) -> dict[str, Any]:
-        return {"value": self.value, "residual": self.residual, "unit": self.unit, "samples": self.samples}
+        out = {"value": self.value, "residual": self.residual, "unit": self.unit, "samples": self.samples}
+        if self.uncertainty is not None:
+            out["uncertainty"] = self.uncertainty
+        return out
 
 
 @dataclass
@@ -78,6 +85,7 @@ class Calibration:
     zoom_samples: list[dict[str, float]] = field(default_factory=list)
     sweep_samples: list[dict[str, Any]] = field(default_factory=list)
     check: dict[str, float] = field(default_factory=dict)
+    methods: dict[str, Any] = field(default_factory=dict)  # per stage: how it was measured, and extent
 
     def camera_model(self):
         """The lens model as an `edge.geometry.CameraModel`."""
@@ -106,6 +114,7 @@ class Calibration:
             "zoom_samples": list(self.zoom_samples),
             "sweep_samples": list(self.sweep_samples),
             "check": dict(self.check),
+            "methods": dict(self.methods),
         }
 
     @classmethod
@@ -132,17 +141,24 @@ class Calibration:
         for key in ("camera", "soft_limits"):
             if not isinstance(data.get(key), Mapping):
                 raise fail(f"'{key}'", "must be an object")
-        for key in ("firmware", "travel", "backlash", "measurements", "check"):
+        for key in ("firmware", "travel", "backlash", "measurements", "check", "methods"):
             if not isinstance(data.get(key, {}), Mapping):
                 raise fail(f"'{key}'", "must be an object")
         measurements: dict[str, Measurement] = {}
         for name, m in data.get("measurements", {}).items():
             try:
+                sigma = m.get("uncertainty")
                 measurements[name] = Measurement(
-                    float(m["value"]), float(m["residual"]), str(m["unit"]), int(m.get("samples", 1))
+                    float(m["value"]),
+                    float(m["residual"]),
+                    str(m["unit"]),
+                    int(m.get("samples", 1)),
+                    None if sigma is None else float(sigma),
                 )
             except (KeyError, TypeError, ValueError):
-                raise fail(f"'measurements.{name}'", "must be {value, residual, unit[, samples]}") from None
+                raise fail(
+                    f"'measurements.{name}'", "must be {value, residual, unit[, samples, uncertainty]}"
+                ) from None
         for axis, value in data.get("backlash", {}).items():
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
                 raise fail(f"'backlash.{axis}'", f"must be a finite number >= 0, got {value!r}")
@@ -162,6 +178,7 @@ class Calibration:
             zoom_samples=[dict(r) for r in data.get("zoom_samples", [])],
             sweep_samples=[dict(r) for r in data.get("sweep_samples", [])],
             check=dict(data.get("check", {})),
+            methods=dict(data.get("methods", {})),
         )
         # The nested objects are checked by their own classes, so a bad value fails at load time.
         for key, build in (("soft_limits", cal.limits), ("camera", cal.camera_model)):

@@ -15,7 +15,7 @@ from edge.calibration.measure import (
     MeasurementError,
     image_difference,
     image_shift_px,
-    require_texture,
+    require_measurable,
     robust_line_fit,
 )
 from edge.calibration.stage import (
@@ -94,7 +94,7 @@ def _sweep(ctx: Context, axis: str, start: tuple[float, float]) -> tuple[list[fl
     for off in offsets:
         ctx.move_to(**{axis: centre + off})
         frames.append(ctx.frame())
-    require_texture(frames[len(frames) // 2])
+    require_measurable(frames[len(frames) // 2])
     return offsets, frames
 
 
@@ -179,7 +179,12 @@ def measure_angular_scale(ctx: Context, start: tuple[float, float]) -> AngularSc
                     f"(the mount or the scene moved, or the axis skips steps)"
                 )
             total = LineFit(
-                first.slope + fit.slope, fit.intercept, fit.residual_rms, fit.n_points, fit.n_inliers
+                first.slope + fit.slope,
+                fit.intercept,
+                fit.residual_rms,
+                fit.n_points,
+                fit.n_inliers,
+                fit.slope_sigma,
             )
             samples = [
                 {
@@ -208,4 +213,6 @@ def measure_angular_scale(ctx: Context, start: tuple[float, float]) -> AngularSc
         fy.residual_rms,
         fx.n_points + fy.n_points,
         tuple(rx + ry),
+        fx.slope_sigma,
+        fy.slope_sigma,
     )

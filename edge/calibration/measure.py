@@ -4,7 +4,9 @@ Everything here is a pure function of images (BGR or grey numpy arrays) and numb
 tested on synthetic frames warped with OpenCV by a known amount. Pixel coordinates are OpenCV's:
 x to the right, y down, origin at the top-left pixel's centre.
 
-- `require_texture`: refuse a dark or featureless frame ("point the camera at a textured scene").
+- `require_measurable`: refuse a dark frame, or one without enough well-spread features for the
+  measurements (a blank wall, a uniform colour): "point the camera at a textured scene".
+  (`require_texture`, the older texture-share check, is kept for callers that want it.)
 - `image_shift_px`: the translation between two frames by phase correlation on a central crop.
 - `robust_line_fit`: a least-squares line that drops outliers, with its RMS residual.
 - `similarity_between`: scale, rotation, translation and the fixed point (the optical centre, for a
@@ -28,6 +30,14 @@ class MeasurementError(ValueError):
 
 class FeaturelessScene(MeasurementError):
     """The frame is too dark or has too little texture to measure anything in it."""
+
+
+class WeakMatch(MeasurementError):
+    """Two frames share too few features for a trustworthy transform (a smaller step may still work)."""
+
+
+class FewFeatures(WeakMatch, FeaturelessScene):
+    """One of two frames has too few features at all (too soft or plain at this zoom)."""
 
 
 TEXTURE_FIX = "point the camera at a textured scene"
@@ -99,6 +109,56 @@ def require_texture(
     return report
 
 
+@dataclass(frozen=True)
+class SceneReport:
+    """What the measurements can hold on to in a frame: its mean grey level (0..1), the number of
+    local features (SIFT keypoints, after a light blur that removes sensor noise) and in how many of
+    the 3 x 3 regions of the frame they lie."""
+
+    mean_level: float
+    n_features: int
+    regions: int
+
+
+_REGIONS = 3
+
+
+def scene_report(frame: np.ndarray) -> SceneReport:
+    """Count the frame's features and their spread over a 3 x 3 grid."""
+    gray = to_gray(frame)
+    g8 = np.clip(cv2.GaussianBlur(gray, (0, 0), 1.0) * 255.0, 0, 255).astype(np.uint8)
+    keypoints = _keypoints(g8)
+    h, w = g8.shape
+    cells = {(int(k.pt[0] * _REGIONS / w), int(k.pt[1] * _REGIONS / h)) for k in keypoints}
+    return SceneReport(float(gray.mean()), len(keypoints), len(cells))
+
+
+def require_measurable(
+    frame: np.ndarray, *, min_level: float = 0.05, min_features: int = 40, min_regions: int = 3
+) -> SceneReport:
+    """Raise `FeaturelessScene` unless the frame is lit and has enough features, well spread.
+
+    The zoom stage needs at least 20 matched features for a similarity transform and the FOV stage a
+    patterned centre for phase correlation; `min_features` leaves room for the matches lost between
+    two frames, and `min_regions` (of 9) keeps a single textured spot from passing (a photo with a
+    wide plain sky still passes). A real room,
+    a table top or a page of text passes easily; a blank wall or a uniform colour has none.
+    """
+    report = scene_report(frame)
+    if report.mean_level < min_level:
+        raise FeaturelessScene(
+            f"the camera image is dark (mean level {report.mean_level:.3f}, need >= {min_level}): "
+            f"check the lens cap and lighting, and {TEXTURE_FIX}"
+        )
+    if report.n_features < min_features or report.regions < min_regions:
+        raise FeaturelessScene(
+            f"the camera image is featureless ({report.n_features} features in {report.regions} of "
+            f"{_REGIONS * _REGIONS} regions of the frame, need >= {min_features} in >= {min_regions}): "
+            f"a blank wall or a uniform surface cannot be measured; {TEXTURE_FIX}"
+        )
+    return report
+
+
 def image_difference(before: np.ndarray, after: np.ndarray) -> float:
     """Mean absolute grey-level difference (0..1) between two frames of the same size."""
     a, b = to_gray(before), to_gray(after)
@@ -164,6 +224,7 @@ class LineFit:
     residual_rms: float
     n_points: int
     n_inliers: int
+    slope_sigma: float = 0.0  # standard error of the slope (y's unit per x's unit)
 
 
 def robust_line_fit(x: Sequence[float], y: Sequence[float], *, k_sigma: float = 3.0) -> LineFit:
@@ -187,8 +248,11 @@ def robust_line_fit(x: Sequence[float], y: Sequence[float], *, k_sigma: float = 
         keep = new_keep
     slope, intercept = np.polyfit(xs[keep], ys[keep], 1)
     resid = ys[keep] - (slope * xs[keep] + intercept)
+    n = int(keep.sum())
+    spread = float(np.sum((xs[keep] - xs[keep].mean()) ** 2))
+    slope_sigma = math.sqrt(float(np.sum(resid**2)) / max(n - 2, 1) / spread) if spread > 0 else 0.0
     return LineFit(
-        float(slope), float(intercept), float(np.sqrt(np.mean(resid**2))), int(xs.size), int(keep.sum())
+        float(slope), float(intercept), float(np.sqrt(np.mean(resid**2))), int(xs.size), n, slope_sigma
     )
 
 
@@ -231,11 +295,19 @@ def fixed_point_px(scale: float, rotation_deg: float, tx: float, ty: float) -> t
 _SIFT = None
 
 
-def _features(gray_u8: np.ndarray):
+def _sift():
     global _SIFT
     if _SIFT is None:
         _SIFT = cv2.SIFT_create(nfeatures=2000, contrastThreshold=0.02)  # low: zoomed-in views are soft
-    return _SIFT.detectAndCompute(gray_u8, None)
+    return _SIFT
+
+
+def _features(gray_u8: np.ndarray):
+    return _sift().detectAndCompute(gray_u8, None)
+
+
+def _keypoints(gray_u8: np.ndarray):
+    return _sift().detect(gray_u8, None)
 
 
 def similarity_between(before: np.ndarray, after: np.ndarray, *, min_inliers: int = 20) -> Similarity:
@@ -246,7 +318,7 @@ def similarity_between(before: np.ndarray, after: np.ndarray, *, min_inliers: in
     ka, da = _features(a8)
     kb, db = _features(b8)
     if da is None or db is None or len(ka) < min_inliers or len(kb) < min_inliers:
-        raise FeaturelessScene(
+        raise FewFeatures(
             f"too few image features to measure a zoom step ({len(ka)} and {len(kb)}, need {min_inliers}): "
             f"{TEXTURE_FIX}"
         )
@@ -254,12 +326,21 @@ def similarity_between(before: np.ndarray, after: np.ndarray, *, min_inliers: in
     pairs = matcher.knnMatch(da, db, k=2)
     good = [m for m, *rest in pairs if rest and m.distance < 0.75 * rest[0].distance]
     if len(good) < min_inliers:
-        raise MeasurementError(
+        raise WeakMatch(
             f"only {len(good)} features match between the two frames (need {min_inliers}): the step is too "
             f"large or the scene changed; use smaller zoom steps or {TEXTURE_FIX}"
         )
     src = np.float32([ka[m.queryIdx].pt for m in good])
     dst = np.float32([kb[m.trainIdx].pt for m in good])
+    return fit_similarity(src, dst, min_inliers=min_inliers)
+
+
+def fit_similarity(src: np.ndarray, dst: np.ndarray, *, min_inliers: int = 20) -> Similarity:
+    """The similarity mapping points `src` onto `dst` (n x 2 each, matched by row): RANSAC, then least
+    squares on the inliers. Raises `WeakMatch` when fewer than `min_inliers` agree."""
+    src, dst = np.float32(src).reshape(-1, 2), np.float32(dst).reshape(-1, 2)
+    if len(src) < max(min_inliers, 3):
+        raise WeakMatch(f"only {len(src)} matched points (need {min_inliers})")
     matrix, mask = cv2.estimateAffinePartial2D(
         src,
         dst,
@@ -271,9 +352,9 @@ def similarity_between(before: np.ndarray, after: np.ndarray, *, min_inliers: in
     )
     n_inl = 0 if mask is None else int(mask.sum())
     if matrix is None or mask is None or n_inl < min_inliers:
-        raise MeasurementError(
+        raise WeakMatch(
             f"no consistent scale change found between the two frames ({n_inl} "
-            f"inliers of {len(good)} matches, need {min_inliers})"
+            f"inliers of {len(src)} matches, need {min_inliers})"
         )
     inl = mask.ravel().astype(bool)
     matrix, sigma_a = _refine_similarity(src[inl], dst[inl])
@@ -284,7 +365,7 @@ def similarity_between(before: np.ndarray, after: np.ndarray, *, min_inliers: in
     pred = src[inl] @ matrix[:, :2].T + matrix[:, 2]
     residual = float(np.sqrt(np.mean(np.sum((pred - dst[inl]) ** 2, axis=1))))
     fp = fixed_point_px(scale, rotation, tx, ty) if abs(scale - 1.0) > 0.01 else None
-    return Similarity(scale, rotation, tx, ty, fp, len(good), int(inl.sum()), residual, sigma_a)
+    return Similarity(scale, rotation, tx, ty, fp, len(src), int(inl.sum()), residual, sigma_a)
 
 
 def _refine_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, float]:

@@ -31,7 +31,9 @@ def measure_mount(ctx: Context) -> MountResult:
     s = ctx.settings
     ctx.progress("  homing all axes")
     try:
-        ctx.mount.home(timeout=s.move_timeout_s)
+        # the probe tells the far switch from the home switch by where the homing cycle ended
+        timeout = s.move_timeout_s or ctx.mount.homing_deadline()
+        ctx.mount.home(timeout=timeout, to_home_pose=not s.probe_switches)
     except HomingError as exc:
         raise CalibrationError(
             f"mount: homing failed: {exc}. An axis that does not move (motor, driver, wiring) or a missing "

@@ -40,6 +40,7 @@ class Settings:
     preload_deg: float = 2.0  # approach distance that takes up the backlash before a sweep
     zoom_first_step_units: float = 30.0
     zoom_step_scale: float = 1.35  # aim for this scale change per zoom step
+    zoom_min_step_units: float = 4.0  # weak matches halve the zoom step down to this floor
     zoom_max_units: float | None = None  # default: the zoom soft limit
     backlash_approach_deg: float = 3.0
     backlash_repeats: int = 2
@@ -48,7 +49,7 @@ class Settings:
     max_check_error_frac: float = 0.03  # of the frame width
     min_change: float = 0.004  # mean grey change below which "the image did not change"
     retries: int = 2
-    move_timeout_s: float = 60.0
+    move_timeout_s: float | None = None  # per move/homing; None: derived from the firmware's settings
     settle_s: float = 0.0  # wait after each move before grabbing (a real camera's exposure lag)
     probe_switches: bool = False  # opt-in: measure each pan/tilt far end at its limit switch
     probe_feed_deg_min: float = 60.0  # the slow approach to a switch, degrees per minute
@@ -60,6 +61,7 @@ class Settings:
             "sweep_step_deg",
             "preload_deg",
             "zoom_first_step_units",
+            "zoom_min_step_units",
             "backlash_approach_deg",
             "max_sweep_residual_px",
             "max_zoom_residual_px",
@@ -70,6 +72,8 @@ class Settings:
             "probe_timeout_s",
         ):
             value = getattr(self, name)
+            if value is None and name == "move_timeout_s":
+                continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"calibration setting {name} = {value!r} must be a positive number")
         for name in ("margin_deg", "zoom_margin_units", "min_change", "settle_s"):
@@ -106,6 +110,8 @@ class AngularScale:
     residual_y_px: float
     samples: int
     sweep_samples: tuple[dict[str, Any], ...] = ()  # per sweep position: axis, offset, shift, residual
+    focal_x_sigma_px: float = 0.0  # standard errors of the focal lengths (the sweep line fits' slopes)
+    focal_y_sigma_px: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -117,6 +123,12 @@ class ZoomCurve:
     step_residual_px: float  # worst RMS reprojection error of a zoom step
     magnification_at_start: float = 1.0  # m at the lowest reachable zoom (where the FOV is measured)
     magnification_rel_sigma: float = 0.0  # relative standard error of m at the last step (chained)
+    centre_sigma_px: float = 0.0  # standard error of the optical centre (weighted spread / sqrt(n))
+    measured_to_units: float = 0.0  # the last zoom position actually measured
+    extended_to_units: float = 0.0  # where the table ends (> measured_to_units when extended)
+    extension: str = ""  # how the table was extended past the measured end ("" when it was not)
+    steps_units: tuple[float, ...] = ()  # the zoom steps taken, in order
+    halvings: int = 0  # how often a weak match halved the step
 
 
 @dataclass(frozen=True)
@@ -124,6 +136,7 @@ class Backlash:
     pan_deg: float
     tilt_deg: float
     residual_deg: float  # largest spread between repeats
+    sigma_deg: float = 0.0  # standard error of the mean of the repeats (the larger axis's)
 
 
 @dataclass(frozen=True)

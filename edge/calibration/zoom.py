@@ -1,9 +1,11 @@
 """Stage 3, the zoom curve: per zoom step the scale change and its fixed point (the optical centre)
-from SIFT features, chained into a monotone magnification table m(zoom units).
+from SIFT features, chained into a monotone magnification table m(zoom units). Weak matches halve the
+step (down to a floor); where the scene runs out of detail the table is extended past the measured end.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -11,10 +13,13 @@ import numpy as np
 
 from edge.calibration.fov import STILL_PX
 from edge.calibration.measure import (
+    TEXTURE_FIX,
     MeasurementError,
+    WeakMatch,
     fit_monotone_table,
     image_difference,
-    require_texture,
+    require_measurable,
+    robust_line_fit,
     similarity_between,
 )
 from edge.calibration.stage import (
@@ -30,6 +35,10 @@ def measure_zoom_curve(ctx: Context, start: tuple[float, float]) -> ZoomCurve:
     """Stage 3: chain the scale changes of zoom steps into m(z); the steps' fixed points give the centre.
 
     Steps adapt so each changes the scale by about `zoom_step_scale` (SIFT matches well up to ~1.5x).
+    When two frames match too weakly (`WeakMatch`: the scene runs out of detail, or the step was too
+    large), the step is halved and tried again, down to `zoom_min_step_units`; a weak match at the
+    floor ends the measured curve there (with at least two steps), and the table is extended to the
+    zoom end by a line fitted through the measured magnifications.
     """
     s = ctx.settings
     zlim = ctx.mount.limits.zoom
@@ -37,40 +46,27 @@ def measure_zoom_curve(ctx: Context, start: tuple[float, float]) -> ZoomCurve:
     z = zlim.min
     ctx.move_to(start[0], start[1], z)
     prev = ctx.frame()
-    require_texture(prev)
+    require_measurable(prev)
     samples: list[dict[str, float]] = [
         {"zoom_units": float(z), "magnification": 1.0, "step_scale": 1.0, "residual_px": 0.0}
     ]
     centres, weights = [], []
     m, step, rel_var = 1.0, s.zoom_first_step_units, 0.0
-    worst = 0.0
+    worst, halvings, stopped = 0.0, 0, ""
     while z < z_end - 1e-6:
         z_next = min(z + step, z_end)
         ctx.move_to(zoom=z_next)
-
-        def one(before: np.ndarray = prev, z_next: float = z_next, z_prev: float = z):
-            after = ctx.frame()
-            if image_difference(before, after) < s.min_change:
-                raise CalibrationError(
-                    f"zoom axis does not change the picture (zoom {z_next:g} units looks like the "
-                    f"previous step): check the zoom motor and its coupling to the lens"
-                    f"{_lens_end_hint(z_prev)}"
-                )
-            sim = similarity_between(before, after)
-            if abs(sim.scale - 1.0) < 0.002 and abs(sim.tx_px) < STILL_PX and abs(sim.ty_px) < STILL_PX:
-                raise CalibrationError(
-                    f"zoom axis does not change the picture (scale {sim.scale:.4f} from the previous step to "
-                    f"zoom {z_next:g} units): check the zoom motor and its coupling to the lens"
-                    f"{_lens_end_hint(z_prev)}"
-                )
-            if sim.residual_px > s.max_zoom_residual_px:
-                raise MeasurementError(
-                    f"zoom step to {z_next:g} units: residual {sim.residual_px:.2f} px exceeds "
-                    f"{s.max_zoom_residual_px} px"
-                )
-            return after, sim
-
+        one = functools.partial(_step, ctx, prev, z_next, z)
         after, sim = retrying(f"zoom step to {z_next:g} units", s.retries + 1, ctx.progress, one)
+        if sim is None:  # a weak match: halve the step, approaching from below again (zoom backlash)
+            if step / 2.0 < s.zoom_min_step_units - 1e-9:
+                stopped = f"{after}"  # the reason, for the message and the file
+                break
+            step /= 2.0
+            halvings += 1
+            ctx.progress(f"  zoom {z_next:g}: {after}; halving the step to {step:g} units")
+            ctx.move_to(zoom=max(zlim.min, z - step))
+            continue
         if sim.scale <= 1.0:
             raise CalibrationError(
                 f"zoom step to {z_next:g} units made the image smaller (scale {sim.scale:.4f}): larger "
@@ -85,26 +81,69 @@ def measure_zoom_curve(ctx: Context, start: tuple[float, float]) -> ZoomCurve:
                 "magnification": m,
                 "step_scale": sim.scale,
                 "residual_px": sim.residual_px,
+                "step_units": float(z_next - z),
             }
         )
         if sim.fixed_point_px is not None:
             centres.append(sim.fixed_point_px)
             weights.append((sim.scale - 1.0) ** 2)  # a larger step locates the fixed point better
         ctx.progress(
-            f"  zoom {z_next:g}: step scale {sim.scale:.4f}, m = {m:.3f}, residual {sim.residual_px:.2f} px"
+            f"  zoom {z_next:g}: step {z_next - z:g} units, scale {sim.scale:.4f}, m = {m:.3f}, "
+            f"residual {sim.residual_px:.2f} px"
         )
         # Next step: aim for a scale change of zoom_step_scale, assuming m is locally linear in z.
         step = float(
             np.clip((z_next - z) * math.log(s.zoom_step_scale) / max(math.log(sim.scale), 1e-3), 5.0, 400.0)
         )
+        # at most double the last good step, so a scene that thins out is not overshot again and again
+        step = max(min(step, 2.0 * (z_next - z)), s.zoom_min_step_units)
         z, prev = z_next, after
     if len(samples) < 3:
+        why = f" ({stopped}; at the smallest step, {s.zoom_min_step_units:g} units)" if stopped else ""
         raise CalibrationError(
-            f"zoom travel [{zlim.min:g}, {z_end:g}] units gave only {len(samples) - 1} zoom step(s); "
-            f"need at least 2: check the zoom soft limit or --zoom-max"
+            f"zoom travel [{zlim.min:g}, {z_end:g}] units gave only {len(samples) - 1} zoom step(s){why}; "
+            f"need at least 2: check the zoom soft limit or --zoom-max, or {TEXTURE_FIX} with finer detail"
         )
     if not centres:
         raise CalibrationError("zoom: no zoom step changed the scale enough to locate the optical centre")
+    return zoom_curve_from_samples(
+        samples, centres, weights, worst, rel_var, z_end, halvings, stopped, ctx
+    )
+
+
+def _step(ctx: Context, before: np.ndarray, z_next: float, z_prev: float):
+    """One zoom step's frame and similarity; (reason, None) on a weak match, to be halved."""
+    s = ctx.settings
+    after = ctx.frame()
+    if image_difference(before, after) < s.min_change:
+        raise CalibrationError(
+            f"zoom axis does not change the picture (zoom {z_next:g} units looks like the "
+            f"previous step): check the zoom motor and its coupling to the lens"
+            f"{_lens_end_hint(z_prev)}"
+        )
+    try:
+        sim = similarity_between(before, after)
+    except WeakMatch as exc:
+        return str(exc).split(":")[0], None
+    if abs(sim.scale - 1.0) < 0.002 and abs(sim.tx_px) < STILL_PX and abs(sim.ty_px) < STILL_PX:
+        raise CalibrationError(
+            f"zoom axis does not change the picture (scale {sim.scale:.4f} from the previous step to "
+            f"zoom {z_next:g} units): check the zoom motor and its coupling to the lens"
+            f"{_lens_end_hint(z_prev)}"
+        )
+    if sim.residual_px > s.max_zoom_residual_px:
+        raise MeasurementError(
+            f"zoom step to {z_next:g} units: residual {sim.residual_px:.2f} px exceeds "
+            f"{s.max_zoom_residual_px} px"
+        )
+    return after, sim
+
+
+def zoom_curve_from_samples(
+    samples, centres, weights, worst, rel_var, z_end, halvings, stopped, ctx
+) -> ZoomCurve:
+    """Normalise the samples (magnifications relative to the first row) to m(0) = 1, fit the monotone
+    table, extend it past a measured end short of `z_end`, and locate the optical centre."""
     w = np.asarray(weights)
     c = np.asarray(centres)
     centre = (c * w[:, None]).sum(0) / w.sum()
@@ -120,12 +159,40 @@ def measure_zoom_curve(ctx: Context, start: tuple[float, float]) -> ZoomCurve:
         )
     for sample in samples:
         sample["magnification"] /= m_at_0
-    fitted = fit_monotone_table([x["zoom_units"] for x in samples], [x["magnification"] for x in samples])
+    zs = [x["zoom_units"] for x in samples]
+    fitted = fit_monotone_table(zs, [x["magnification"] for x in samples])
     for sample, (_, fm) in zip(samples, fitted, strict=True):
         sample["fitted"] = fm
-    table = _strict_table(fitted)
+    rows = list(fitted)
+    z_meas, extension = zs[-1], ""
+    if z_meas < z_end - 1e-6:
+        # The scene ran out of detail: carry on along the line through the measured steps (a real
+        # lens's m(z) is close to linear in its drive position; the file and printout say so).
+        line = robust_line_fit(zs, [x["magnification"] for x in samples])
+        m_end = max(line.slope * z_end + line.intercept, rows[-1][1] + 1e-6)
+        rows.append((float(z_end), float(m_end)))
+        extension = f"linear fit of the {len(samples)} measured points (slope {line.slope:.5f} x per unit)"
+        ctx.progress(
+            f"  zoom measured up to {z_meas:g} units ({stopped}); table extended to {z_end:g} units by a "
+            f"{extension}"
+        )
+    table = _strict_table(rows)
     centre_px = (float(centre[0]), float(centre[1]))
-    return ZoomCurve(table, tuple(samples), centre_px, spread, worst, 1.0 / m_at_0, math.sqrt(rel_var))
+    return ZoomCurve(
+        table,
+        tuple(samples),
+        centre_px,
+        spread,
+        worst,
+        1.0 / m_at_0,
+        math.sqrt(rel_var),
+        centre_sigma_px=spread / math.sqrt(len(centres)),
+        measured_to_units=float(z_meas),
+        extended_to_units=float(rows[-1][0]),
+        extension=extension,
+        steps_units=tuple(float(x.get("step_units", 0.0)) for x in samples[1:]),
+        halvings=halvings,
+    )
 
 
 def _lens_end_hint(z_last_units: float) -> str:

@@ -5,6 +5,7 @@
     "v4l2src ! … ! appsink"             a GStreamer pipeline (any spec with " ! ")
     "still.png", "image:still.raw.jpg"  a still image file
     "sim:generate?seed=1", "sim:scene.png?hfov=58&units_per_x=85"   the virtual PTZ camera
+    "sim:generate?pose_file=/tmp/pose.json"   ... posed by `eyevla-edge mock --pose-file` (another process)
 
 This factory stands above what it builds (`edge.camera.capture`, `edge.sim.virtual_camera`), so the
 sources themselves import no opener.
@@ -36,6 +37,9 @@ def open_camera(spec: int | str, pose_source: Callable[[], Any] | None = None, *
             raise ValueError("camera spec is empty; use e.g. 0, /dev/video0, still.png or sim:generate")
     try:
         if isinstance(spec, str) and spec.startswith("sim:"):
+            spec, pose_file = _split_pose_file(spec)
+            if pose_file is not None:  # the mock's optics (backlash included) beat the firmware's count
+                pose_source = _pose_file_source(pose_file)
             return VirtualPTZCamera.from_spec(spec, pose_source=pose_source, **options)
         if pose_source is not None:
             raise ValueError(f"pose_source is only used by the virtual camera, not by {spec!r}")
@@ -49,3 +53,30 @@ def open_camera(spec: int | str, pose_source: Callable[[], Any] | None = None, *
         return OpenCVCamera(spec, **options)
     except TypeError as exc:  # an option the source does not take
         raise ValueError(f"camera {spec!r}: {exc}") from exc
+
+
+def _split_pose_file(spec: str) -> tuple[str, str | None]:
+    """`sim:…?pose_file=PATH&…` -> (the spec without it, PATH); (spec, None) without one."""
+    from urllib.parse import parse_qsl, urlencode
+
+    head, _, query = spec.partition("?")
+    pairs = parse_qsl(query, keep_blank_values=True)
+    paths = [v for k, v in pairs if k == "pose_file"]
+    if not paths:
+        return spec, None
+    rest = urlencode([(k, v) for k, v in pairs if k != "pose_file"])
+    return (f"{head}?{rest}" if rest else head), paths[-1]
+
+
+def _pose_file_source(path: str) -> Callable[[], tuple[float, float, float]]:
+    """A pose source reading the JSON pose that `eyevla-edge mock --pose-file` keeps up to date."""
+    import json
+
+    def pose() -> tuple[float, float, float]:
+        try:
+            data = json.loads(Path(path).read_text())
+            return float(data["pan_deg"]), float(data["tilt_deg"]), float(data["zoom_units"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"pose_file {path} cannot be read ({exc}): start `eyevla-edge mock "
+                             f"--pose-file {path}` first") from None
+    return pose

@@ -1,8 +1,10 @@
 """`eyevla-edge calibrate`: factory calibration of one unit (mount travel, lens, backlash) into its
-calibration file, with the summary table and the `--plot` PNG (zoom curve and residuals, drawn with
-OpenCV). `--probe-switches` (opt-in) measures the pan/tilt travel at the limit switches. The stages
-live in `edge.calibration.run`, the file format in `edge.calibration.file`. Heavy modules (numpy, OpenCV) are
-imported inside the functions so `eyevla-edge --help` stays fast."""
+calibration file, with the summary table and the `--plot` figure (`edge.calibration.plot`, matplotlib;
+a basic OpenCV drawing when matplotlib is not installed). `calibrate target` writes a ChArUco board to
+print; `--target board.json` measures with it. `--probe-switches` (opt-in) measures the pan/tilt
+travel at the limit switches. The stages live in `edge.calibration.run`, the file format in
+`edge.calibration.file`. Heavy modules (numpy, OpenCV) are imported inside the functions so
+`eyevla-edge --help` stays fast."""
 
 from __future__ import annotations
 
@@ -22,15 +24,19 @@ def _parse_steps(value: str) -> list[str]:
     return steps
 
 
-@click.command("calibrate")
-@click.option(
-    "--port", required=True, help="Mount port: /dev/ttyUSB0, a pty path, or sim:// (mock firmware)."
-)
+@click.group("calibrate", invoke_without_command=True)
+@click.option("--port", help="Mount port: /dev/ttyUSB0, a pty path, or sim:// (mock firmware). Required.")
 @click.option(
     "--camera",
     "camera_spec",
-    required=True,
-    help="Camera on the mount: device index/path, URL, or sim:... (virtual PTZ camera).",
+    help="Camera on the mount: device index/path, URL, or sim:... (virtual PTZ camera). Required.",
+)
+@click.option(
+    "--target",
+    "target_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Measure with a printed ChArUco board (its .json from `calibrate target`) instead of the scene.",
 )
 @click.option(
     "--bridge",
@@ -85,9 +91,12 @@ def _parse_steps(value: str) -> list[str]:
     "switch (a hard-limit alarm, then homing again). Default: the travel from the firmware's settings.",
 )
 @click.option("--yes", "-y", is_flag=True, help="Do not ask before moving the mount (factory line).")
+@click.pass_context
 def calibrate_command(
-    port: str,
-    camera_spec: str,
+    ctx: click.Context,
+    port: str | None,
+    camera_spec: str | None,
+    target_path: str | None,
     bridge: str,
     unit_id: str | None,
     out: str | None,
@@ -99,9 +108,19 @@ def calibrate_command(
     probe_switches: bool,
     yes: bool,
 ) -> None:
-    """Measure the mount and lens of this unit and write its calibration file."""
+    """Measure the mount and lens of this unit and write its calibration file.
+
+    `eyevla-edge calibrate target --out board.png` prints the ChArUco board for `--target`.
+    """
+    if ctx.invoked_subcommand is not None:
+        return
+    for value, hint in ((port, "'--port'"), (camera_spec, "'--camera'")):
+        if not value:
+            raise click.MissingParameter(ctx=ctx, param_type="option", param_hint=hint)
     from edge.calibration.file import CalibrationFileError, default_calibration_path, load_calibration
     from edge.calibration.stage import Settings
+
+    target = _load_target(target_path) if target_path else None
 
     stages = _parse_steps(steps)
     path = Path(out) if out else default_calibration_path()
@@ -145,7 +164,7 @@ def calibrate_command(
     settings = Settings(
         margin_deg=margin, zoom_max_units=zoom_max, settle_s=settle, probe_switches=probe_switches
     )
-    cal = _run(port, camera_spec, bridge, unit, stages, previous, settings)
+    cal = _run(port, camera_spec, bridge, unit, stages, previous, settings, target)
 
     from edge.calibration.file import save_calibration
 
@@ -153,20 +172,39 @@ def calibrate_command(
         written = save_calibration(cal, path)
     except CalibrationFileError as exc:
         raise click.ClickException(str(exc)) from None
-    rows = [("quantity", "value", "residual", "unit"), *summary_rows(cal)]
-    widths = [max(len(r[i]) for r in rows) for i in range(4)]
+    rows = [("quantity", "value", "± (1 sigma)", "residual", "unit"), *summary_rows(cal)]
+    widths = [max(len(r[i]) for r in rows) for i in range(5)]
     click.echo("")
     for i, row in enumerate(rows):
         click.echo("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
         if i == 0:
             click.echo("  ".join("-" * w for w in widths))
+    for line in method_lines(cal):
+        click.echo(line)
     click.echo(f"\nwrote {written}")
     if plot:
+        _write_plot(cal, plot, settings)
+
+
+def _write_plot(cal, plot: str, settings) -> None:
+    """The matplotlib figure (edge.calibration.plot); without matplotlib, the basic OpenCV one."""
+    from edge.calibration.plot import plot_available, save_plot
+
+    if plot_available():
+        try:
+            save_plot(cal, plot, settings)
+        except (OSError, ValueError) as exc:
+            raise click.ClickException(
+                f"could not write the plot {plot} ({exc}): pass a writable path"
+            ) from None
+    else:
         import cv2
 
         if not cv2.imwrite(str(plot), render_plot(cal)):
             raise click.ClickException(f"could not write the plot {plot}: pass a writable .png path")
-        click.echo(f"plot: {plot}")
+        click.echo("note: matplotlib is not installed, so this is the basic plot: "
+                   "pip install 'eyevla-edge[plot]' for the full figure")
+    click.echo(f"plot: {plot}")
 
 
 def _check_writable(path: Path) -> None:
@@ -182,7 +220,43 @@ def _check_writable(path: Path) -> None:
         raise click.ClickException(f"cannot write {path} (permission denied): pass a writable --out")
 
 
-def _run(port, camera_spec, bridge, unit, stages, previous, settings):
+def _load_target(path: str):
+    from edge.calibration.target import TargetError, load_target
+
+    try:
+        return load_target(path)
+    except TargetError as exc:
+        raise click.BadParameter(str(exc), param_hint="--target") from None
+
+
+@calibrate_command.command("target")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="The board image (.png).")
+@click.option("--squares", default="11x8", show_default=True, help="Squares across x down.")
+@click.option("--dpi", type=int, default=300, show_default=True, help="Printer resolution.")
+@click.option("--square-mm", type=float, default=None, help="Square side (default: the largest fitting A4).")
+def target_command(out: str, squares: str, dpi: int, square_mm: float | None) -> None:
+    """Write a ChArUco board to print (PNG) and its description (.json) for `calibrate --target`."""
+    from edge.calibration.target import TargetError, make_target, parse_squares, write_target
+
+    try:
+        target = make_target(parse_squares(squares), dpi=dpi, square_mm=square_mm)
+        png, side = write_target(out, target)
+    except TargetError as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(f"wrote {png} and {side}")
+    click.echo(
+        f"print it at 100% scale (no fit-to-page) at {dpi} dpi: "
+        f"{target.width_mm:g} x {target.height_mm:g} mm, "
+        f"{target.squares_x} x {target.squares_y} squares of {target.square_mm:g} mm "
+        f"({target.dictionary} markers of {target.marker_mm:g} mm)"
+    )
+    click.echo(
+        "mount it flat and facing the camera, filling about half the widest view; then run "
+        f"`eyevla-edge calibrate --target {side} --port ... --camera ...`"
+    )
+
+
+def _run(port, camera_spec, bridge, unit, stages, previous, settings, target=None):
     """Open the mount and camera, run the stages, and always stop and close both."""
     from edge.calibration.run import calibrate
     from edge.calibration.stage import CalibrationError
@@ -205,6 +279,7 @@ def _run(port, camera_spec, bridge, unit, stages, previous, settings):
             previous=previous,
             settings=settings,
             progress=lambda msg: click.echo(msg, err=False),
+            target=target,
         )
     except KeyboardInterrupt:
         _stop(mount)
@@ -250,26 +325,52 @@ def _stop(mount) -> None:
 
 
 # ---------------------------------------------------------------------------------- reporting
-def summary_rows(cal) -> list[tuple[str, str, str, str]]:
-    """(quantity, value, residual, unit) rows for the summary table."""
+def summary_rows(cal) -> list[tuple[str, str, str, str, str]]:
+    """(quantity, value, uncertainty, residual, unit) rows for the summary table."""
 
     def fmt(x: float, digits: int) -> str:
         return f"{(0.0 if abs(x) < 1e-6 else x):.{digits}g}"  # fit noise of 1e-10 reads as 0
 
-    rows = [(name, fmt(m.value, 4), fmt(m.residual, 3), m.unit) for name, m in cal.measurements.items()]
+    rows = [
+        (name, fmt(m.value, 4), "" if m.uncertainty is None else fmt(m.uncertainty, 2), fmt(m.residual, 3),
+         m.unit)
+        for name, m in cal.measurements.items()
+    ]
     for axis, lim in cal.soft_limits.items():
         unit = "units" if axis == "zoom" else "deg"
-        rows.append((f"soft_limits.{axis}", f"[{lim['min']:g}, {lim['max']:g}]", "", unit))
+        rows.append((f"soft_limits.{axis}", f"[{lim['min']:g}, {lim['max']:g}]", "", "", unit))
     if "centring_error_px" in cal.check:
         rows.append(
             (
                 "check.centring_error_px",
                 f"{cal.check['centring_error_px']:.2f}",
                 "",
+                "",
                 f"px (limit {cal.check.get('limit_px', 0):.1f})",
             )
         )
     return rows
+
+
+def method_lines(cal) -> list[str]:
+    """How the zoom curve was measured: the steps, up to which zoom, and how it was extended."""
+    zoom = cal.methods.get("zoom")
+    if not zoom:
+        return []
+    steps = ", ".join(f"{x:.3g}" for x in zoom.get("steps_units", []))
+    lines = [
+        f"\nzoom curve: measured up to {zoom.get('measured_to_units', 0):g} units in steps of [{steps}] "
+        f"units ({zoom.get('halvings', 0)} halved on weak matches)"
+    ]
+    measured, extended = zoom.get("measured_to_units", 0), zoom.get("extended_to_units", 0)
+    if extended > measured + 1e-6:
+        lines.append(f"  extended to {extended:g} units by a {zoom.get('extension')}")
+        if extended > 2 * measured:
+            lines.append(
+                f"  warning: more than half of the zoom range is extrapolated (beyond {measured:g} units): "
+                f"for the long end, point the camera at finer detail or use a printed target (--target)"
+            )
+    return lines
 
 
 def render_plot(cal, width: int = 1000, height: int = 420):

@@ -9,6 +9,12 @@ from typing import Any
 
 import click
 
+# One rule for `infer` and `run`: the EyeVLA-sized decode is a chain of small matrix products, where
+# extra intra-op threads mostly wait on each other (tiny bundle, 2-core host: 31 ms a decision on 1
+# thread, 103 ms on 2, 79 ms on onnxruntime's default).
+THREADS_HELP = ("onnxruntime intra-op threads. 1 is the fastest for the small models measured (extra "
+                "threads wait on each other); try more for a large model on a dedicated device.")
+
 
 def _interval(text: str | None, option: str) -> tuple[float, float] | None:
     """'LO:HI' -> (lo, hi); either side may be empty for unbounded."""
@@ -66,7 +72,21 @@ def _overlay_suffix(overlay: str | None) -> str | None:
 
 
 def _format_action(action: Any) -> str:
-    return f"pan {action.pan_deg:+.1f}°  tilt {action.tilt_deg:+.1f}°  zoom {action.zoom_units:+.0f} units"
+    """'pan +1.0°  tilt -2.0°  zoom +30 units' for an Action or its JSON dict."""
+    a = action if isinstance(action, dict) else action.as_dict()
+    return f"pan {a['pan_deg']:+.1f}°  tilt {a['tilt_deg']:+.1f}°  zoom {a['zoom_units']:+.0f} units"
+
+
+def check_lines(model: Any, geometry: Any, delta: Any, disagreement: Any, width: int = 10) -> list[str]:
+    """The model's and the geometry's action and their difference (check mode), as `infer` prints them
+    and `look` too; Actions or their JSON dicts. Nothing without a geometry action."""
+    if geometry is None or model is None:
+        return []
+    lines = [f"{'model':<{width}}{_format_action(model)}", f"{'geometry':<{width}}{_format_action(geometry)}"]
+    if delta is not None:
+        verdict = f"DISAGREE on {', '.join(disagreement)}" if disagreement else "agree within tolerance"
+        lines.append(f"{'delta':<{width}}{_format_action(delta)}   {verdict}")
+    return lines
 
 
 def _report(d: Any) -> str:
@@ -78,12 +98,8 @@ def _report(d: Any) -> str:
         f"[model input {d.input_size[0]}x{d.input_size[1]}: {tuple(d.bbox_model)}]",
         f"action    {_format_action(d.action)}   (source: {d.action_source})",
     ]
-    if d.geometry_action is not None:
-        lines.append(f"model     {_format_action(d.model_action)}")
-        lines.append(f"geometry  {_format_action(d.geometry_action)}")
-    if d.action_delta is not None and d.action_source == "check":
-        verdict = f"DISAGREE on {', '.join(d.disagreement)}" if d.disagreement else "agree within tolerance"
-        lines.append(f"delta     {_format_action(d.action_delta)}   {verdict}")
+    delta = d.action_delta if d.action_source == "check" else None
+    lines += check_lines(d.model_action, d.geometry_action, delta, d.disagreement)
     lines += [
         f"output    {d.text}",
         f"decoder   {d.decoder_calls} calls for {len(d.tokens)} output tokens ({d.sampled_tokens} sampled, "
@@ -113,15 +129,16 @@ def _report(d: Any) -> str:
 @click.option("--pan-range", default=None, help="Reachable relative pan LO:HI in degrees (live limits).")
 @click.option("--tilt-range", default=None, help="Reachable relative tilt LO:HI in degrees.")
 @click.option("--zoom-range", default=None, help="Reachable zoom increase LO:HI in zoom units.")
-@click.option("--threads", type=click.IntRange(min=1), default=None,
-              help="onnxruntime intra-op threads [onnxruntime's default: one per physical core].")
-@click.option("--provider", "providers", multiple=True,
-              help="Execution provider, repeatable, e.g. CUDAExecutionProvider [CPU].")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True, help=THREADS_HELP)
+@click.option("--provider", "--providers", "providers", multiple=True,
+              help="Execution providers, most preferred first: NAME:KEY=VALUE;...,NAME..., e.g. "
+                   "'cuda:device_id=0,cpu' (repeatable; no silent CPU fallback without cpu)  [default: cpu]")
 @click.option("--no-spin", is_flag=True, help="Idle onnxruntime threads sleep instead of busy-waiting "
                                            "(faster when other processes share the cores).")
 @click.option("--no-forced-runs", is_flag=True, help="One decoder call per output token (for comparison).")
 @click.option("--temperature", type=float, default=0.0, show_default=True, help="0 = greedy.")
-@click.option("--top-p", type=float, default=1.0, show_default=True)
+@click.option("--top-p", type=float, default=1.0, show_default=True,
+              help="Nucleus sampling: sample from the smallest set of tokens this likely (1 = all).")
 @click.option("--seed", type=int, default=None, help="Sampling seed.")
 def infer(bundle_dir: str, image: str, instruction: str, as_json: bool, overlay: str | None,
           action_source: str, calibration: str | None, tolerance: str, pose: str, pan_range: str | None,
@@ -169,7 +186,7 @@ def infer(bundle_dir: str, image: str, instruction: str, as_json: bool, overlay:
 
         from edge.inference.overlay import draw_decision
 
-        drawn = draw_decision(frame, decision, camera, start)
+        drawn = draw_decision(frame, decision, camera, start, instruction=instruction)
         ok, data = cv2.imencode(overlay_suffix, drawn)
         if not ok:
             raise click.ClickException(f"cannot encode {overlay} as {overlay_suffix}; use .png or .jpg")

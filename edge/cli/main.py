@@ -29,7 +29,8 @@ from edge.cli.calibrate import calibrate_command  # noqa: E402 - registered afte
 
 main.add_command(calibrate_command)
 
-from edge.cli.run import demo, look, run  # noqa: E402 - registered after main exists
+from edge.cli.demo import demo  # noqa: E402 - registered after main exists
+from edge.cli.run import look, run  # noqa: E402 - registered after main exists
 
 for _command in (run, look, demo):
     main.add_command(_command)
@@ -42,3 +43,7 @@ for _command in _mount_commands:
 from edge.cli.infer import infer  # noqa: E402 - registered after main exists
 
 main.add_command(infer)
+
+from edge.cli.eval import eval_command  # noqa: E402 - registered after main exists
+
+main.add_command(eval_command)

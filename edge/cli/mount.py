@@ -90,12 +90,14 @@ def _pose_text(pose: Any) -> str:
 
 @click.command("home")
 @mount_options
-@click.option("--timeout", type=float, default=120.0, show_default=True, help="Seconds for the cycle.")
-def home_command(port: str, bridge: str, baud: int | None, limits_file: str | None, timeout: float) -> None:
+@click.option("--timeout", type=float, default=None,
+              help="Seconds for the cycle [default: from the firmware's homing settings].")
+def home_command(port: str, bridge: str, baud: int | None, limits_file: str | None,
+                 timeout: float | None) -> None:
     """Run the homing cycle on all axes and print the homed pose."""
 
     def action(mount: Any) -> None:
-        click.echo(f"homed: {_pose_text(mount.home(timeout=timeout))}")
+        click.echo(f"homed: {_pose_text(mount.home(timeout=timeout or mount.homing_deadline()))}")
 
     _run(port, bridge, baud, limits_file, action)
 
@@ -111,7 +113,8 @@ def _move_command(name: str, relative: bool) -> click.Command:
     @click.option("--zoom", type=float, default=None, help=f"Zoom {what}, zoom units (larger is narrower).")
     @click.option("--clamp", is_flag=True, help="Clamp to the soft limits instead of refusing (says so).")
     @click.option("--home", "home_first", is_flag=True, help="Home first (a fresh connection is un-homed).")
-    @click.option("--timeout", type=float, default=60.0, show_default=True, help="Seconds for the move.")
+    @click.option("--timeout", type=float, default=None,
+                  help="Seconds for the move [default: from the firmware's rates and accelerations].")
     def command(
         port: str,
         bridge: str,
@@ -122,14 +125,14 @@ def _move_command(name: str, relative: bool) -> click.Command:
         zoom: float | None,
         clamp: bool,
         home_first: bool,
-        timeout: float,
+        timeout: float | None,
     ) -> None:
         if pan is None and tilt is None and zoom is None:
             raise click.UsageError("give at least one of --pan, --tilt, --zoom")
 
         def action(mount: Any) -> None:
             if home_first:
-                mount.home()
+                mount.home(timeout=mount.homing_deadline())
             if relative:
                 result = mount.move_by(pan or 0.0, tilt or 0.0, zoom or 0.0, clamp=clamp, timeout=timeout)
             else:
@@ -204,18 +207,66 @@ def find_port_command(interactive: bool | None) -> None:
 
 
 @click.command("mock")
+@click.option("--bridge", type=click.Choice(["grbl", "modbus"]), default="grbl", show_default=True,
+              help="grbl: the Grbl 1.1 mock on a pty; modbus: three simulated Modbus drives.")
+@click.option("--transport", type=click.Choice(["rtu", "tcp"]), default="rtu", show_default=True,
+              help="Modbus only: RTU on a pty, or TCP on 127.0.0.1 (an ephemeral port).")
 @click.option("--link", type=click.Path(dir_okay=False), help="Also make this symlink to the pty.")
-@click.option("--fast", is_flag=True, help="Test speeds: moves and homing in milliseconds.")
-@click.option("--rate", type=float, help="Max rate of every axis, deg/min ($110-$112).")
-@click.option("--accel", type=float, help="Acceleration of every axis, deg/s^2 ($120-$122).")
-@click.option("--backlash", type=float, default=0.0, help="Backlash of every axis (deg / zoom units).")
-def mock_command(
-    link: str | None, fast: bool, rate: float | None, accel: float | None, backlash: float
-) -> None:
-    """Start the Grbl 1.1 mock firmware on a pseudo-terminal and print its path (Ctrl-C stops it)."""
+@click.option("--fast", is_flag=True, help="Grbl: test speeds, moves and homing in milliseconds.")
+@click.option("--rate", type=float, help="Grbl: max rate of every axis, deg/min ($110-$112).")
+@click.option("--accel", type=float, help="Grbl: acceleration of every axis, deg/s^2 ($120-$122).")
+@click.option("--backlash", type=float, default=0.0, show_default=True,
+              help="Grbl: backlash of every axis (deg / zoom units).")
+@click.option("--pose-file", type=click.Path(dir_okay=False),
+              help="Grbl: keep the simulated optics' pose (backlash included) in this JSON file, for a "
+                   "virtual camera in another process: `--camera 'sim:generate?pose_file=FILE'`. Without "
+                   "it such a camera sees the firmware's position, which has no backlash.")
+def mock_command(bridge: str, transport: str, link: str | None, fast: bool, rate: float | None,
+                 accel: float | None, backlash: float, pose_file: str | None) -> None:
+    """Start mock firmware and print its port (a pty path, or tcp://HOST:PORT); Ctrl-C stops it."""
+    if bridge == "modbus":
+        grbl_only = {"--fast": fast, "--rate": rate, "--accel": accel, "--backlash": backlash or None,
+                     "--pose-file": pose_file}
+        given = [name for name, value in grbl_only.items() if value]
+        if given:
+            raise click.UsageError(f"{', '.join(given)} only apply to the Grbl mock; drop them or use "
+                                   f"--bridge grbl")
+        if link and transport == "tcp":
+            raise click.UsageError("--link makes a symlink to a pty: use it with --transport rtu")
+        _serve_modbus(transport, link)
+    else:
+        if transport != "rtu":
+            raise click.UsageError("--transport is for --bridge modbus (the Grbl mock is a serial pty)")
+        _serve_grbl(link, fast, rate, accel, backlash, pose_file)
+
+
+def _wait_for_stop(every: Callable[[], None] | None = None) -> None:
+    """Block until SIGTERM or Ctrl-C, calling `every()` about 20 times a second."""
     import signal
     import threading
 
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    try:
+        while not done.wait(0.05):
+            if every is not None:
+                every()
+    except KeyboardInterrupt:
+        pass
+
+
+def write_pose_file(path: Path, pose: Any) -> None:
+    """Replace `path` atomically with {"pan_deg", "tilt_deg", "zoom_units"}: a reader never sees half."""
+    import os
+
+    pan, tilt, zoom = pose
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps({"pan_deg": pan, "tilt_deg": tilt, "zoom_units": zoom}))
+    os.replace(tmp, path)
+
+
+def _serve_grbl(link: str | None, fast: bool, rate: float | None, accel: float | None, backlash: float,
+                pose_file: str | None) -> None:
     from firmware_bridge import MountError
     from firmware_bridge.mock import AXES, GrblSimulator
 
@@ -226,18 +277,45 @@ def mock_command(
         )  # fmt: skip
     except (MountError, OSError) as exc:
         raise click.ClickException(f"cannot start the mock: {exc}") from None
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
     with sim:
+        publish = None
+        if pose_file:
+            path = Path(pose_file)
+
+            def publish() -> None:
+                write_pose_file(path, sim.physical_pose())
+
+            try:
+                publish()
+            except OSError as exc:
+                raise click.ClickException(f"--pose-file {pose_file}: {exc.strerror}") from None
         click.echo(sim.path)
         where = f" (link {link})" if link else ""
         hint = f"try `eyevla-edge status --port {sim.path}`"
         click.echo(f"mock Grbl 1.1h on {sim.path}{where}: {hint}", err=True)
+        if backlash and not pose_file:
+            click.echo("note: a virtual camera in another process sees the firmware's position, not the "
+                       "backlash; pass --pose-file FILE and give the camera sim:...?pose_file=FILE", err=True)
+        _wait_for_stop(publish)
+
+
+def _serve_modbus(transport: str, link: str | None) -> None:
+    from firmware_bridge.mock import DriveSimulator
+
+    with DriveSimulator() as sim:
         try:
-            while not done.wait(0.2):
-                pass
-        except KeyboardInterrupt:
-            pass
+            url = sim.start(transport)
+        except (OSError, RuntimeError) as exc:
+            raise click.ClickException(f"cannot start the simulated drives: {exc}") from None
+        if link:
+            link_path = Path(link)
+            link_path.unlink(missing_ok=True)
+            link_path.symlink_to(url)
+        click.echo(url)
+        where = f" (link {link})" if link else ""
+        click.echo(f"simulated Modbus drives ({transport.upper()}) on {url}{where}: try `eyevla-edge "
+                   f"status --bridge modbus --port {link or url}`", err=True)
+        _wait_for_stop()
 
 
 COMMANDS = (find_port_command, home_command, jog_command, move_command, status_command, mock_command)

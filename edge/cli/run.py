@@ -1,4 +1,4 @@
-"""`eyevla-edge run` (the daemon), `eyevla-edge look` (its client) and `eyevla-edge demo`.
+"""`eyevla-edge run` (the daemon) and `eyevla-edge look` (its client); the demo is in `edge.cli.demo`.
 
 Nothing heavy is imported at module level: `eyevla-edge --help` stays fast.
 """
@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -15,6 +14,8 @@ from pathlib import Path
 from typing import Any
 
 import click
+
+from edge.cli.infer import THREADS_HELP, check_lines
 
 WARM_INSTRUCTION = "Look at the object in the centre."
 
@@ -165,26 +166,78 @@ def _config_from(config_path: str | None, options: dict[str, Any]) -> Any:
 
 
 # ---------------------------------------------------------------------- eyevla-edge run
+class _List(click.ParamType):
+    """`A,B,C` -> ("A", "B", "C")."""
+
+    name = "LIST"
+
+    def convert(self, value: Any, param: Any, ctx: Any) -> Any:
+        if isinstance(value, tuple):
+            return value
+        items = tuple(v.strip() for v in str(value).split(",") if v.strip())
+        return items or self.fail(f"{value!r} names nothing; e.g. CPUExecutionProvider", param, ctx)
+
+
+class _Numbers(click.ParamType):
+    """`1,2` (or `1:2`) -> (1.0, 2.0): exactly `n` numbers; the config checks their meaning."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self.name = ",".join(["N"] * n)
+
+    def convert(self, value: Any, param: Any, ctx: Any) -> Any:
+        if isinstance(value, tuple):
+            return value
+        parts = str(value).replace(":", ",").split(",")
+        try:
+            numbers = tuple(float(p) for p in parts)
+        except ValueError:
+            numbers = ()
+        if len(numbers) != self.n:
+            self.fail(f"{value!r} is not {self.n} comma-separated numbers, e.g. "
+                      f"{','.join(['0'] * self.n)}", param, ctx)
+        return numbers
+
+
 @click.command("run")
 @click.option("--port", help="Mount port: /dev/ttyUSB0, /dev/serial/by-id/..., a pty, or sim:// (mock).")
-@click.option("--bridge", type=click.Choice(["grbl", "modbus"]), help="Firmware bridge [grbl].")
-@click.option("--camera", help="Camera: index, device, file, URL, GStreamer pipeline or sim:... [0].")
+@click.option("--bridge", type=click.Choice(["grbl", "modbus"]), help="Firmware bridge  [default: grbl]")
+@click.option("--camera", help="Camera: index, device, file, URL, GStreamer pipeline, sim:...  [default: 0]")
 @click.option("--bundle", type=click.Path(file_okay=False), help="Model bundle directory.")
 @click.option("--calibration", type=click.Path(dir_okay=False), help="Calibration JSON (limits, camera).")
-@click.option("--listen", help="API address HOST:PORT or unix:PATH [127.0.0.1:8765].")
+@click.option("--listen", help="API address HOST:PORT or unix:PATH  [default: 127.0.0.1:8765]")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False),
-              help="TOML config [/etc/eyevla/edge.toml when it exists].")
+              help="TOML config  [default: /etc/eyevla/edge.toml when it exists]")
 @click.option("--start-pose", type=click.Choice(["home", "wide", "current"]), help="Pose a look starts from.")
 @click.option("--home-on-start", type=click.Choice(["auto", "always", "never"]), help="Home at start-up.")
 @click.option("--action-source", type=click.Choice(["model", "geometry", "check"]), help="Default source.")
-@click.option("--park/--no-park", default=None, help="Park at home_pose on shutdown [park].")
-@click.option("--threads", type=int, help="onnxruntime intra-op threads [1].")
-@click.option("--queue-size", type=int, help="Requests that may wait for the mount [4].")
-@click.option("--deadline-s", type=float, help="Longest time a request may take, seconds [30].")
-@click.option("--settle-ms", type=float, help="Wait after a move before the after-frame, ms [100].")
-@click.option("--log-level", type=click.Choice(["debug", "info", "warning", "error"]), help="[info]")
+@click.option("--park/--no-park", default=None, help="Park at home_pose on shutdown  [default: park]")
+@click.option("--threads", type=int, help=THREADS_HELP + "  [default: 1]")
+@click.option("--queue-size", type=int, help="Requests that may wait for the mount  [default: 4]")
+@click.option("--deadline-s", type=float, help="Longest time a request may take, seconds  [default: 30]")
+@click.option("--settle-ms", type=float, help="Wait after a move before the after-frame, ms  [default: 100]")
+@click.option("--log-level", type=click.Choice(["debug", "info", "warning", "error"]),
+              help="Log level  [default: info]")
 @click.option("--debug-faults", is_flag=True, default=None, help="Allow POST /v1/debug/fault (sim:// only).")
-def run(config_path: str | None, **options: Any) -> None:
+@click.option("--providers", type=_List(), help="Execution providers, most preferred first: "
+              "NAME:KEY=VALUE;KEY=VALUE,NAME..., e.g. 'cuda:device_id=0,cpu' (no silent CPU fallback "
+              "without cpu)  [default: cpu]")
+@click.option("--token", help="Bearer token the API requires  [default: none]")
+@click.option("--allow-remote/--no-allow-remote", default=None,
+              help="Allow --listen beyond localhost  [default: no]")
+@click.option("--home-pose", type=_Numbers(3), help="Home/park pose PAN,TILT,ZOOM  [default: 0,0,0]")
+@click.option("--pan-limits-deg", type=_Numbers(2), help="Pan soft limits MIN,MAX  [default: calibration]")
+@click.option("--tilt-limits-deg", type=_Numbers(2), help="Tilt soft limits MIN,MAX  [default: calibration]")
+@click.option("--zoom-limits-units", type=_Numbers(2),
+              help="Zoom soft limits MIN,MAX  [default: calibration]")
+@click.option("--move-timeout-s", type=float, help="Longest single move, seconds  [default: see edge.toml]")
+@click.option("--max-body-bytes", type=int, help="Largest request body  [default: 16384]")
+@click.option("--max-instruction-chars", type=int, help="Longest instruction  [default: 500]")
+@click.option("--frames-kept", type=int, help="Before/after frames kept for /v1/frame.jpg?id=  [default: 16]")
+@click.option("--wait-for-port", "wait_for_port_s", type=click.FloatRange(min=0), default=0.0,
+              show_default=True, help="Wait up to this many seconds for a device --port to appear (a "
+                                      "mount powered after boot); 0 fails at once.")
+def run(config_path: str | None, wait_for_port_s: float, **options: Any) -> None:
     """Run the daemon: camera -> model -> mount, serving the local HTTP API."""
     from edge.daemon.logs import log_event, setup_logging
 
@@ -204,6 +257,7 @@ def run(config_path: str | None, **options: Any) -> None:
 
     notifier = Notifier()
     try:
+        wait_for_port(config.port, wait_for_port_s, notifier.status, beat=notifier.watchdog_if_due)
         daemon = assemble(config, notifier=notifier)
     except click.ClickException as exc:
         log_event("start_failed", level="error", error=exc.message)
@@ -223,18 +277,47 @@ def run(config_path: str | None, **options: Any) -> None:
         log_event("stopped")
 
 
+def wait_for_port(port: str | None, timeout_s: float, status: Any, sleep: Any = time.sleep,
+                  clock: Any = time.monotonic, beat: Any = None) -> None:
+    """Wait for a device path `port` to exist (a mount powered up after the service started), saying so
+    through `status` (systemd's STATUS=); ClickException naming the udev rule when it never comes.
+    URLs (sim://, tcp://) and a zero timeout return at once."""
+    import os
+
+    from edge.daemon.logs import log_event
+
+    if not timeout_s or not port or not port.startswith("/") or os.path.exists(port):
+        return
+    status(f"waiting for {port} (up to {timeout_s:.0f} s)")
+    log_event("waiting_for_port", port=port, timeout_s=timeout_s)
+    end = clock() + timeout_s
+    while not os.path.exists(port):
+        if clock() >= end:
+            raise click.ClickException(
+                f"{port} did not appear in {timeout_s:.0f} s: is the mount powered and plugged in? The "
+                f"udev rule (/etc/udev/rules.d/99-eyevla.rules) must match its serial number "
+                f"(`eyevla-edge find-port` lists the ports), or set port in /etc/eyevla/edge.toml")
+        if beat is not None:
+            beat()  # systemd's watchdog must not kill a service that is only waiting
+        sleep(0.5)
+    log_event("port_appeared", port=port)
+
+
 # ---------------------------------------------------------------------- eyevla-edge look
 def _client_from(api: str | None, token: str | None, config_path: str | None, timeout_s: float) -> Any:
     from edge.daemon.api import ApiClient
     from edge.daemon.config import DEFAULT_CONFIG_PATH, ConfigError, read_config_file
 
     values: dict[str, Any] = {}
-    path = config_path or (DEFAULT_CONFIG_PATH if DEFAULT_CONFIG_PATH.exists() else None)
+    # With --api the default config is none of our business (a normal user cannot read it); an
+    # explicit --config is still read for its token.
+    path = config_path or (DEFAULT_CONFIG_PATH if api is None and DEFAULT_CONFIG_PATH.exists() else None)
     if path is not None and (api is None or token is None):
         try:
             values = read_config_file(path)
         except ConfigError as exc:
-            raise click.ClickException(str(exc)) from None
+            hint = "" if config_path else " (or pass --api HOST:PORT and --token to skip it)"
+            raise click.ClickException(f"{exc}{hint}") from None
     address = api or values.get("listen", "127.0.0.1:8765")
     if address.startswith(("0.0.0.0:", "[::]:")):
         address = "127.0.0.1:" + address.rpartition(":")[2]
@@ -243,18 +326,23 @@ def _client_from(api: str | None, token: str | None, config_path: str | None, ti
 
 @click.command("look")
 @click.argument("instruction")
-@click.option("--api", help="Daemon address HOST:PORT or unix:PATH [listen from the config].")
-@click.option("--token", help="Bearer token [token from the config].")
+@click.option("--api", help="Daemon address HOST:PORT or unix:PATH  [default: listen from the config]")
+@click.option("--token", help="Bearer token  [default: token from the config]")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), help="TOML config to read.")
 @click.option("--no-execute", is_flag=True, help="Decide only; do not move.")
-@click.option("--start-pose", type=click.Choice(["home", "wide", "current"]), help="[the daemon's default]")
-@click.option("--action-source", type=click.Choice(["model", "geometry", "check"]))
+@click.option("--start-pose", type=click.Choice(["home", "wide", "current"]),
+              help="Pose the look starts from  [default: the daemon's start_pose]")
+@click.option("--action-source", type=click.Choice(["model", "geometry", "check"]),
+              help="Action from the model, from its box by the geometry, or both compared (check "
+                   "prints both and their difference)  [default: the daemon's action_source]")
 @click.option("--save", type=click.Path(dir_okay=False), help="Save the after-frame (JPEG) here.")
 @click.option("--json", "as_json", is_flag=True, help="Print the daemon's whole JSON answer.")
-@click.option("--timeout-s", type=float, default=60.0, show_default=True)
+@click.option("--timeout-s", type=float, default=60.0, show_default=True,
+              help="Seconds to wait for the daemon's answer (a look that homes first takes longer).")
+@click.option("--max-looks", type=int, help="Look again from the after-pose, up to K looks  [default: 1]")
 def look(instruction: str, api: str | None, token: str | None, config_path: str | None, no_execute: bool,
          start_pose: str | None, action_source: str | None, save: str | None, as_json: bool,
-         timeout_s: float) -> None:
+         timeout_s: float, max_looks: int | None) -> None:
     """Send one instruction to the running daemon and print what it decided and did."""
     from edge.daemon.errors import ServiceError
 
@@ -264,6 +352,8 @@ def look(instruction: str, api: str | None, token: str | None, config_path: str 
         body["start_pose"] = start_pose
     if action_source:
         body["action_source"] = action_source
+    if max_looks is not None:
+        body["max_looks"] = max_looks
     try:
         got = client.look(instruction, **body)
         if save:
@@ -286,12 +376,17 @@ def describe_look(got: dict[str, Any]) -> str:
     lines = [f"box      {_box(d.get('bbox'))} (camera-frame pixels)",
              f"action   pan {a.get('pan_deg', 0):+.1f}°  tilt {a.get('tilt_deg', 0):+.1f}°  "
              f"zoom {a.get('zoom_units', 0):+.0f} units"]
+    if d.get("action_source") == "check":  # as `infer` prints it: both actions and their difference
+        lines += check_lines(d.get("model_action"), d.get("geometry_action"), d.get("action_delta"),
+                             d.get("disagreement") or (), width=9)
     if got.get("executed"):
         clamped = got["move"].get("clamped") or []
         note = f"  ({'; '.join(clamped)})" if clamped else ""
         lines.append(f"moved to {_pose(got['final_pose'])}{note}")
     else:
         lines.append(f"not moved; pose {_pose(got['final_pose'])}")
+    if "looks" in got:  # a re-look (max_looks > 1): the box and action above are the last look's
+        lines.append(f"looks    {got['n_looks']} (stopped by {got['stopped_by']})")
     t = got.get("timings_ms", {})
     lines.append("timings  " + "  ".join(f"{k} {v:.0f} ms" for k, v in t.items()))
     return "\n".join(lines)
@@ -305,167 +400,3 @@ def _box(bbox: Any) -> str:
 
 def _pose(p: dict[str, float]) -> str:
     return f"pan {p['pan_deg']:+.1f}°  tilt {p['tilt_deg']:+.1f}°  zoom {p['zoom_units']:.0f}"
-
-
-# ---------------------------------------------------------------------- eyevla-edge demo
-DEMO_INSTRUCTIONS = ("What is the brand of the {label}?", "Zoom in on the {label}.",
-                     "Read the text on the {label}.")
-DEMO_IMAGE_SIZE = (448, 336)  # model input (and virtual camera frame) width, height in pixels
-
-
-def demo_cache_dir() -> Path:
-    import os
-
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "eyevla-edge"
-
-
-def demo_bundle(cache: Path, say) -> Path:
-    """The demo bundle: built once from a random tiny checkpoint, then reused.
-
-    The build runs `eyevla-export` in a child process: edge never imports the export side (torch,
-    transformers), so a device install without the export extra still runs everything else.
-    """
-    import os
-    import shutil
-    import subprocess
-    from importlib.metadata import version
-
-    bundle = cache / f"demo-bundle-{version('eyevla-edge')}"
-    if (bundle / "manifest.json").exists():
-        say(f"reusing the demo bundle {bundle}")
-        return bundle
-    cache.mkdir(parents=True, exist_ok=True)
-    checkpoint = cache / "demo-checkpoint"
-    shutil.rmtree(checkpoint, ignore_errors=True)
-    w, h = DEMO_IMAGE_SIZE
-    steps = [["tiny", "--out", str(checkpoint), "--size", "tiny", "--seed", "0"],
-             ["build", "--model", str(checkpoint), "--out", str(bundle), "--quantize", "int8",
-              "--image-size", f"{w}x{h}", "--force", "--threads", "1"]]
-    say("building the demo bundle once (a random tiny checkpoint -> ONNX int8, with eyevla-export) ...")
-    t0 = time.monotonic()
-    env = {**os.environ, "HF_HUB_DISABLE_PROGRESS_BARS": "1", "HF_HUB_OFFLINE": "1",
-           "TRANSFORMERS_VERBOSITY": "error"}
-    try:
-        for args in steps:
-            done = subprocess.run([sys.executable, "-m", "export.cli", *args], env=env,
-                                  capture_output=True, text=True)
-            if done.returncode != 0:
-                tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or ["(no output)"]
-                hint = (" (install the export extra: scripts/setup-venv)"
-                        if "No module named" in tail[0] else "")
-                raise click.ClickException(f"building the demo bundle failed at `eyevla-export {args[0]}`: "
-                                           f"{tail[0]}{hint}; or pass --bundle DIR")
-    finally:
-        shutil.rmtree(checkpoint, ignore_errors=True)
-    say(f"built {bundle} in {time.monotonic() - t0:.1f} s")
-    return bundle
-
-
-@click.command("demo")
-@click.option("--bundle", type=click.Path(file_okay=False), help="Use this bundle instead of the demo one.")
-@click.option("--out", type=click.Path(file_okay=False), default="eyevla-demo", show_default=True,
-              help="Where the before/after frames go.")
-@click.option("--seed", type=int, default=1, show_default=True, help="Generated scene.")
-@click.option("-n", "n_looks", type=int, default=3, show_default=True, help="Instructions to send.")
-@click.option("--action-source", type=click.Choice(["model", "geometry", "check"]), default="model",
-              show_default=True)
-def demo(bundle: str | None, out: str, seed: int, n_looks: int, action_source: str) -> None:
-    """With nothing connected: mock firmware + virtual camera + demo model, a few looks via the API."""
-    from edge.daemon.api import ApiClient
-    from edge.daemon.config import load_config
-    from edge.daemon.errors import ServiceError
-    from edge.daemon.logs import setup_logging
-
-    setup_logging("warning")
-    say = click.echo
-    say("eyevla-edge demo: mock GRBL firmware on a pty, a virtual PTZ camera on a generated scene, "
-        "the daemon and its HTTP API on loopback.")
-    if bundle is None:
-        bundle = str(demo_bundle(demo_cache_dir(), say))
-        say("NOTE: the demo model has RANDOM weights (no trained reference model exists yet): its boxes "
-            "and actions are noise. The demo shows the pipeline, the timings and the scoring, not "
-            "EyeVLA's accuracy.")
-    w, h = DEMO_IMAGE_SIZE
-    camera_spec = f"sim:generate?seed={seed}&w={w}&h={h}&hfov=58"
-    config = load_config(None, {
-        "port": "sim://?fast=1", "camera": camera_spec, "bundle": bundle, "listen": "127.0.0.1:0",
-        "start_pose": "home", "settle_ms": 0.0, "action_source": action_source, "park": True,
-        "threads": 1,
-    }, default_path=Path("/nonexistent"))
-    t0 = time.monotonic()
-    daemon = assemble(config)
-    say(f"daemon ready on {daemon.server.address} in {time.monotonic() - t0:.1f} s "
-        f"(bundle verified, mock homed, model warm)")
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    client = ApiClient(daemon.server.address, timeout_s=60)
-    camera = daemon.camera
-    labels = _visible_labels(camera)
-    verdicts = []
-    try:
-        for i in range(n_looks):
-            label = labels[i % len(labels)]
-            instruction = DEMO_INSTRUCTIONS[i % len(DEMO_INSTRUCTIONS)].format(label=label)
-            say(f"\n[{i + 1}/{n_looks}] POST /v1/look {json.dumps({'instruction': instruction})}")
-            try:
-                got = client.look(instruction)
-            except ServiceError as exc:
-                say(f"  error: {exc.message}")
-                continue
-            start = tuple(got["start_pose"].values())
-            truth = camera.targets(start).get(label)
-            say(f"  target   {label} at {_box(truth)} in the start frame (truth from the scene)")
-            say("  " + describe_look(got).replace("\n", "\n  "))
-            for key, name in (("before_frame_url", "before"), ("after_frame_url", "after")):
-                if got.get(key):
-                    path = out_dir / f"look{i + 1}-{name}.jpg"
-                    path.write_bytes(client.frame(got[key]))
-            if truth is not None:  # what a correct box would have given: checks geometry and scoring
-                say("  " + _reference_line(camera, label, truth, start))
-            try:
-                verdict = camera.score(label)
-                verdicts.append(verdict.ok)
-                say(f"  completion ({label}): {'MET' if verdict.ok else 'not met'}  "
-                    f"({_verdict_text(verdict)})")
-            except ValueError as exc:  # the target is behind the camera after the move
-                verdicts.append(False)
-                say(f"  completion ({label}): not met ({exc})")
-            say(f"  frames   {out_dir}/look{i + 1}-before.jpg, {out_dir}/look{i + 1}-after.jpg")
-    finally:
-        daemon.stop()
-    met = sum(verdicts)
-    say(f"\ncompletion criterion met {met}/{len(verdicts)} (random weights: expect about 0). "
-        f"Mount parked. Frames in {out_dir}/.")
-    if len(verdicts) < n_looks:
-        sys.exit(1)
-
-
-def _verdict_text(verdict: Any) -> str:
-    dx, dy = verdict.centre_offset
-    return (f"inside frame {'yes' if verdict.inside else 'no'}, centre offset {dx:.0%}/{dy:.0%} (<= 10%), "
-            f"fill {verdict.fill:.0%} (>= 35%)")
-
-
-def _visible_labels(camera: Any) -> list[str]:
-    """Scene objects wholly in view from the home pose first, then the rest."""
-    boxes = camera.targets((0.0, 0.0, 0.0))
-    w, h = camera.camera_model.width_px, camera.camera_model.height_px
-    seen = [k for k, b in boxes.items()
-            if b is not None and b[0] >= 0 and b[1] >= 0 and b[2] <= w and b[3] <= h]
-    return seen + [k for k in boxes if k not in seen]
-
-
-def _reference_line(camera: Any, label: str, truth: Any, start: tuple[float, float, float]) -> str:
-    """The geometric action from the TRUE box, and whether it would meet the completion criterion."""
-    from edge.geometry import bbox_to_action
-
-    try:
-        ideal = bbox_to_action(truth, camera.camera_model, start)
-        end = (start[0] + ideal.pan_deg, start[1] + ideal.tilt_deg, start[2] + ideal.zoom_units)
-        met = camera.score(label, pose=end).ok
-    except ValueError as exc:
-        return f"reference: no geometric action from the true box ({exc})"
-    return (f"reference: from the TRUE box the geometry gives pan {ideal.pan_deg:+.1f}°  tilt "
-            f"{ideal.tilt_deg:+.1f}°  zoom {ideal.zoom_units:+.0f} -> completion "
-            f"{'MET' if met else 'not met'} (not executed)")

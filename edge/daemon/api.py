@@ -1,6 +1,6 @@
 """The daemon's local HTTP + JSON API (http.server), and a small client for it.
 
-    POST /v1/look        {instruction, execute=true, start_pose, action_source, deadline_s}
+    POST /v1/look        {instruction, execute=true, start_pose, action_source, max_looks=1, deadline_s}
     GET  /v1/frame.jpg   the latest camera frame; ?id=N one of the recent before/after frames
     GET  /v1/status      mount state, pose, limits, queue
     POST /v1/home        {axes: ["pan", ...]}  (reopens a lost link first)
@@ -33,6 +33,7 @@ from urllib.parse import parse_qs, urlsplit
 from edge.daemon.config import ACTION_SOURCES, START_POSES, EdgeConfig, Listen
 from edge.daemon.errors import BadRequest, Busy, ServiceError
 from edge.daemon.logs import log_event
+from edge.daemon.looks import check_max_looks
 
 AXES = ("pan", "tilt", "zoom")
 MOVE_KEYS = {"pan_deg", "tilt_deg", "zoom_units"}
@@ -62,7 +63,8 @@ def _choice(body: dict[str, Any], key: str, allowed: tuple[str, ...], default: s
 def _bool(body: dict[str, Any], key: str, default: bool) -> bool:
     value = body.get(key, default)
     if not isinstance(value, bool):
-        raise ApiError(f"{key} = {value!r} must be true or false", code="bad_request", http_status=400)
+        raise ApiError(f"{key} = {value!r} must be true or false", code="bad_request", http_status=400,
+                       fix=f'send "{key}": true or "{key}": false')
     return value
 
 
@@ -72,14 +74,16 @@ def _number(body: dict[str, Any], key: str) -> float | None:
         return None
     # json.loads reads NaN and Infinity; with clamp=true an infinite target would run to a limit.
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ApiError(f"{key} = {value!r} must be a finite number", code="bad_request", http_status=400)
+        raise ApiError(f"{key} = {value!r} must be a finite number", code="bad_request", http_status=400,
+                       fix=f'send a JSON number, e.g. "{key}": 1.5')
     return float(value)
 
 
 def _deadline(body: dict[str, Any]) -> float | None:
     deadline = _number(body, "deadline_s")
     if deadline is not None and deadline <= 0:
-        raise ApiError(f"deadline_s = {deadline} must be above 0", code="bad_request", http_status=400)
+        raise ApiError(f"deadline_s = {deadline} must be above 0", code="bad_request", http_status=400,
+                       fix="send a positive number of seconds, or leave deadline_s out")
     return deadline
 
 
@@ -93,7 +97,8 @@ class Api:
 
     # ------------------------------------------------------------------ validation
     def parse_look(self, body: dict[str, Any]) -> tuple[dict[str, Any], float | None]:
-        _fields(body, {"instruction", "execute", "start_pose", "action_source", "deadline_s"}, "look")
+        _fields(body, {"instruction", "execute", "start_pose", "action_source", "max_looks", "deadline_s"},
+                "look")
         instruction = body.get("instruction")
         if not isinstance(instruction, str) or not instruction.strip():
             raise ApiError("instruction must be a non-empty string", code="bad_request", http_status=400,
@@ -108,6 +113,7 @@ class Api:
             "execute": _bool(body, "execute", True),
             "start_pose": _choice(body, "start_pose", START_POSES, self.config.start_pose),
             "action_source": _choice(body, "action_source", ACTION_SOURCES, self.config.action_source),
+            "max_looks": check_max_looks(body.get("max_looks", 1)),  # the re-look (edge.daemon.looks)
         }
         return params, _deadline(body)
 
@@ -116,7 +122,7 @@ class Api:
         params: dict[str, Any] = {k: _number(body, k) for k in MOVE_KEYS}
         if all(v is None for v in params.values()):
             raise ApiError("move: give at least one of pan_deg, tilt_deg, zoom_units", code="bad_request",
-                           http_status=400)
+                           http_status=400, fix='e.g. {"pan_deg": 10, "relative": true}')
         params["relative"] = _bool(body, "relative", False)
         params["clamp"] = _bool(body, "clamp", False)
         return params
@@ -127,7 +133,7 @@ class Api:
         if axes is not None and (not isinstance(axes, list) or not axes
                                  or any(a not in AXES for a in axes)):
             raise ApiError(f"axes = {axes!r} must be a non-empty list of {list(AXES)}", code="bad_request",
-                           http_status=400)
+                           http_status=400, fix='e.g. {"axes": ["pan"]}, or an empty body for every axis')
         return {"axes": axes}
 
     # ------------------------------------------------------------------ routing
@@ -136,9 +142,7 @@ class Api:
         svc = self.service
         route = (method, path)
         if route == ("GET", "/healthz"):
-            ok, reason = svc.healthy()
-            return _json(200 if ok else 503, {"ok": ok, "reason": reason,
-                                              "mount_connected": svc.mount is not None})
+            return self._health()
         if route == ("GET", "/metrics"):
             return 200, "text/plain; version=0.0.4; charset=utf-8", svc.metrics.render().encode(), {}
         if route == ("GET", "/v1/status"):
@@ -170,6 +174,20 @@ class Api:
         raise ApiError(f"no such endpoint: {path}", code="not_found", http_status=404,
                        fix="see GET /v1/status, POST /v1/look, GET /healthz")
 
+    def _health(self) -> tuple[int, str, bytes, dict[str, str]]:
+        """200 only while the service loop runs AND the mount is connected; `loop_ok` tells a liveness
+        probe whether restarting the daemon would help (it would not for an unplugged mount)."""
+        loop_ok, reason = self.service.healthy()
+        connected = self.service.mount is not None
+        if loop_ok and not connected:
+            reason = f"the mount is disconnected ({getattr(self.service, '_mount_lost', None) or 'lost'})"
+        body: dict[str, Any] = {"ok": loop_ok and connected, "loop_ok": loop_ok, "mount_connected": connected,
+                                "reason": reason}
+        if not body["ok"]:
+            body["fix"] = ("reconnect the mount, then POST /v1/home" if loop_ok
+                           else "restart the daemon (systemctl restart eyevla-edge); see its log")
+        return _json(200 if body["ok"] else 503, body)
+
     def _frame(self, query: dict[str, list[str]]) -> tuple[int, str, bytes, dict[str, str]]:
         frame_id: int | None = None
         if "id" in query:
@@ -177,7 +195,7 @@ class Api:
                 frame_id = int(query["id"][0])
             except ValueError:
                 raise ApiError(f"id = {query['id'][0]!r} must be a whole number", code="bad_request",
-                               http_status=400) from None
+                               http_status=400, fix="use the frame URL a look answered") from None
             data = self.service.frames.get(frame_id)
             if data is None:
                 raise ApiError(f"frame {frame_id} is gone (only the last {self.config.frames_kept} are "
@@ -192,8 +210,26 @@ ROUTES = [("GET", "/healthz"), ("GET", "/metrics"), ("GET", "/v1/status"), ("GET
           ("POST", "/v1/debug/fault")]
 
 
+def _fallback_fix(status: int) -> str:
+    """The fix an error answer carries when the code that raised it named none."""
+    if status >= 500:
+        return "see GET /v1/status and the daemon's log (journalctl -u eyevla-edge)"
+    return "see the request table of the local API in the README"
+
+
+def _rounded(data: Any) -> Any:
+    """Floats to 3 decimals (1/1000 of a degree or zoom unit): no -48.867999999999995 in an answer."""
+    if isinstance(data, float):
+        return round(data, 3)
+    if isinstance(data, dict):
+        return {k: _rounded(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [_rounded(v) for v in data]
+    return data
+
+
 def _json(status: int, data: Any) -> tuple[int, str, bytes, dict[str, str]]:
-    return status, "application/json", (json.dumps(data) + "\n").encode(), {}
+    return status, "application/json", (json.dumps(_rounded(data)) + "\n").encode(), {}
 
 
 class _Handler(BaseHTTPRequestHandler):
@@ -224,9 +260,7 @@ class _Handler(BaseHTTPRequestHandler):
                            fix="send Content-Length")
         length_text = self.headers.get("Content-Length")
         if length_text is None:
-            if self.command == "POST":
-                raise ApiError("POST needs a Content-Length header", code="length_required", http_status=411)
-            return None
+            return None  # no length, no chunks: an empty body (RFC 9112 §6.3), as `curl -X POST` sends
         try:
             length = int(length_text)
             if length < 0:
@@ -234,7 +268,7 @@ class _Handler(BaseHTTPRequestHandler):
         except ValueError:
             self.close_connection = True
             raise ApiError(f"Content-Length {length_text!r} is not a byte count", code="bad_request",
-                           http_status=400) from None
+                           http_status=400, fix="send the body's length in bytes") from None
         if length > limit:
             self._drain(length)
             raise ApiError(f"body is {length} bytes; the limit is {limit}", code="too_large", http_status=413,
@@ -242,7 +276,8 @@ class _Handler(BaseHTTPRequestHandler):
         raw = self.rfile.read(length) if length else b""
         if len(raw) < length:
             self.close_connection = True
-            raise ApiError("the body ended before Content-Length bytes", code="bad_request", http_status=400)
+            raise ApiError("the body ended before Content-Length bytes", code="bad_request", http_status=400,
+                           fix="send as many bytes as Content-Length says")
         if not raw.strip():
             return None
         try:
@@ -252,7 +287,7 @@ class _Handler(BaseHTTPRequestHandler):
                            fix='send a JSON object, e.g. {"instruction": "..."}') from None
         if not isinstance(body, dict):
             raise ApiError(f"body must be a JSON object, got {type(body).__name__}", code="bad_json",
-                           http_status=400)
+                           http_status=400, fix='send a JSON object, e.g. {"instruction": "..."}')
         return body
 
     def _drain(self, length: int) -> None:
@@ -288,7 +323,8 @@ class _Handler(BaseHTTPRequestHandler):
             body = self._read_body(api.config.max_body_bytes)
             status, ctype, data, headers = api.handle(method, path, parse_qs(split.query), body)
         except ServiceError as exc:
-            status, ctype, data, headers = _json(exc.http_status, exc.to_dict())
+            status, ctype, data, headers = _json(exc.http_status, {"fix": _fallback_fix(exc.http_status),
+                                                                   **exc.to_dict()})
             if isinstance(exc, Busy):
                 headers = {"Retry-After": "1"}
             if exc.http_status == 401:

@@ -108,7 +108,9 @@ class EdgeConfig:
     park: bool = True                        # move to home_pose on shutdown
     queue_size: int = 4                      # requests waiting behind the current one
     deadline_s: float = 30.0                 # default (and largest) time a request may take
-    move_timeout_s: float = 20.0             # longest single move
+    # Motion deadlines come from the firmware's rates, accelerations and homing settings (estimate x 1.5
+    # + 2 s, firmware_bridge.deadlines); move_timeout_s, when set, is a floor under each of them.
+    move_timeout_s: float | None = None
     settle_ms: float = 100.0                 # wait after the mount is idle before the after-frame
     max_body_bytes: int = 16384
     max_instruction_chars: int = 500
@@ -187,7 +189,7 @@ def _coerce(key: str, value: Any, where: str) -> Any:
     if kind == "int":
         if isinstance(value, bool) or not isinstance(value, int):
             raise bad("a whole number")
-    elif kind == "float":
+    elif kind in ("float", "float | None"):
         if not number(value):
             raise bad("a finite number")
         value = float(value)
@@ -205,8 +207,16 @@ def _coerce(key: str, value: Any, where: str) -> Any:
             raise bad("[min, max], two finite numbers with min < max")
         return (float(value[0]), float(value[1]))
     elif key == "providers":
+        from edge.inference.providers import ProviderError, parse_providers
+
+        if isinstance(value, str):
+            value = [value]
         if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-            raise bad("a list of onnxruntime provider names, e.g. ['CUDAExecutionProvider']")
+            raise bad("a list of providers, e.g. ['cuda:device_id=0', 'cpu']")
+        try:
+            parse_providers(value, where=f"{where}: providers")
+        except ProviderError as exc:
+            raise ConfigError(str(exc)) from None
         return tuple(value)
     if key in _POSITIVE and value <= 0:
         raise bad("a number above 0")

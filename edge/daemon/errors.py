@@ -84,7 +84,12 @@ def service_error_from(exc: MountError) -> ServiceError:
     """A firmware bridge error as the API answers it."""
     if isinstance(exc, NotHomedError):
         err: ServiceError = NeedsHoming(str(exc), fix="POST /v1/home, then retry")
-    elif isinstance(exc, (LimitError, MountConfigError)):
+    elif isinstance(exc, LimitError):  # in the API's words, not the Python/CLI ones of the message
+        lo, hi = exc.allowed
+        err = ServiceError(f"{exc.axis} target {exc.requested:g} is outside the soft limits [{lo:g}, {hi:g}]",
+                           code="limits", http_status=422,
+                           fix='stay inside the limits of GET /v1/status, or send "clamp": true')
+    elif isinstance(exc, MountConfigError):
         err = ServiceError(str(exc), code="limits", http_status=422, fix="stay inside GET /v1/status limits")
     elif isinstance(exc, ConnectionLost):
         err = MountUnavailable(f"lost the link to the mount: {exc}",

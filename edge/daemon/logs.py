@@ -142,3 +142,15 @@ def _labels(labels: tuple[tuple[str, str], ...]) -> str:
 
 def _num(value: float) -> str:
     return str(int(value)) if float(value).is_integer() else repr(float(value))
+
+
+def ms_since(t0: float) -> float:
+    """Milliseconds since `t0` (a time.monotonic() reading), rounded to the microsecond."""
+    return round((time.monotonic() - t0) * 1000, 3)
+
+
+def pose_text(pose: Any) -> str:
+    """A pose (pan, tilt, zoom) as one log value: "12.00,-3.50,200.0", or "unknown"."""
+    if pose is None:
+        return "unknown"
+    return f"{pose.pan_deg:.2f},{pose.tilt_deg:.2f},{pose.zoom_units:.1f}"

@@ -13,12 +13,12 @@ pings the watchdog between requests and between the stages of one.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import queue
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -26,50 +26,38 @@ import numpy as np
 from edge.daemon.config import EdgeConfig
 from edge.daemon.errors import (
     Aborted,
-    BadRequest,
     Busy,
     DeadlineExceeded,
     MountUnavailable,
-    NeedsHoming,
     ServiceError,
     ShuttingDown,
     service_error_from,
 )
-from edge.daemon.frames import FrameStore, decision_to_dict
-from edge.daemon.logs import Metrics, log_event
+from edge.daemon.frames import FrameStore
+from edge.daemon.job import Job
+from edge.daemon.logs import Metrics, log_event, pose_text
+from edge.daemon.requests import RequestHandlers
 from edge.daemon.sdnotify import Notifier
 from firmware_bridge import (
     ConnectionLost,
+    Deadline,
     FirmwareAlarm,
     Mount,
     MountError,
     MountState,
     MountStatus,
-    MountTimeout,
     Pose,
 )
 
 FrameGrabber = Callable[[], np.ndarray]
 
-
-@dataclass
-class Job:
-    """One queued request. The worker fills `result` or `error` and sets `done`."""
-
-    kind: str  # "look", "home", "move"
-    params: dict[str, Any]
-    deadline: float  # time.monotonic() by which it must be answered
-    id: int = 0
-    enqueued: float = field(default_factory=time.monotonic)
-    done: threading.Event = field(default_factory=threading.Event)
-    result: dict[str, Any] | None = None
-    error: ServiceError | None = None
-
-    def remaining_s(self) -> float:
-        return self.deadline - time.monotonic()
+# A decision may take this many times the warm-up decision before the daemon counts it as stuck: a
+# look's deadline grows by that much (a 7B model on a Jetson decides in a minute, not in 30 s), and
+# the watchdog is pinged for that long while the decision runs.
+DECISION_MARGIN = 2.0
 
 
-class Service:
+class Service(RequestHandlers):
     """The daemon: owns the mount (reopened through `mount_factory` after a lost link), the frame
     grabber and the runtime, and serves requests one at a time on its worker thread.
 
@@ -102,6 +90,7 @@ class Service:
         self._mount_lock = threading.Lock()
         self._last_error: str | None = None
         self._grab_lock = threading.Lock()  # camera objects need not be thread-safe
+        self.decision_s: float | None = None  # how long the warm-up decision took
 
     # ------------------------------------------------------------------ mount handle
     @property
@@ -121,6 +110,7 @@ class Service:
             self._mount_lost = str(exc)
             raise MountUnavailable(f"cannot open the mount: {exc}",
                                    fix="check the cable and the --port setting, then POST /v1/home") from exc
+        mount.home_pose = Pose(*self.config.home_pose)  # where every homing ends (inside the limits)
         with self._mount_lock:
             self._mount = mount
             self._mount_lost = None
@@ -164,16 +154,19 @@ class Service:
         log_event("mount_open", port=mount.port, homed=all(mount.homed.values()))
         if home == "always" or (home == "auto" and not all(mount.homed.values())):
             self.notifier.status("homing")
+            log_event("homing", reason="start-up", homed=dict(mount.homed))
             t0 = time.monotonic()
-            pose = mount.home(timeout=max(self.config.move_timeout_s, 60.0))
-            log_event("homed", ms=(time.monotonic() - t0) * 1000, pose=_pose_text(pose))
+            pose = mount.home(timeout=self._floored(mount.homing_deadline()))
+            log_event("homed", ms=(time.monotonic() - t0) * 1000, pose=pose_text(pose))
             self._to_home_pose(mount)
         if warm:
             self.notifier.status("warming the model")
             t0 = time.monotonic()
             frame = self.grab()
             self.runtime.decide(frame, "Look at the object in the centre.", limits=None)
-            log_event("model_warm", ms=(time.monotonic() - t0) * 1000)
+            self.decision_s = time.monotonic() - t0
+            log_event("model_warm", ms=self.decision_s * 1000,
+                      look_deadline_s=self.config.deadline_s + self.decision_allowance_s())
         self._worker = threading.Thread(target=self._run, name="eyevla-service", daemon=True)
         self._worker.start()
 
@@ -190,7 +183,7 @@ class Service:
         self._drain(ShuttingDown("the daemon is shutting down", fix="retry when it is back"))
         if self._worker is not None:
             self._queue.put(None)  # wake it; it sees _closing and exits
-            self._worker.join(timeout=self.config.move_timeout_s + 5)
+            self._worker.join(timeout=self._current_budget_s() + 5)
         # A request queued in the instant between the first drain and the worker's exit.
         self._drain(ShuttingDown("the daemon is shutting down", fix="retry when it is back"))
         park = self.config.park if park is None else park
@@ -201,19 +194,19 @@ class Service:
             _quietly(mount.close)
             log_event("mount_closed", port=mount.port)
 
-    def _to_home_pose(self, mount: Mount, timeout_s: float | None = None) -> Pose | None:
+    def _to_home_pose(self, mount: Mount) -> Pose | None:
         """After homing the mount sits at its switches, often outside the soft limits: go to
         home_pose (clamped into the limits), the known pose every look can start from."""
         pan, tilt, zoom = self.config.home_pose
-        result = mount.move_to(pan, tilt, zoom, clamp=True, timeout=timeout_s or self.config.move_timeout_s)
-        return result.pose
+        result = mount.move_to(pan, tilt, zoom, clamp=True, wait=False)
+        return mount.wait_idle(self._floored(result.deadline))
 
     def _park(self, mount: Mount) -> None:
         try:
             if not all(mount.homed.values()):
                 log_event("park_skipped", level="warning", reason="not homed")
                 return
-            log_event("parked", pose=_pose_text(self._to_home_pose(mount)))
+            log_event("parked", pose=pose_text(self._to_home_pose(mount)))
         except MountError as exc:
             log_event("park_failed", level="warning", error=str(exc))
 
@@ -232,6 +225,8 @@ class Service:
         if self._closing.is_set():
             raise ShuttingDown("the daemon is shutting down", fix="retry when it is back")
         limit = self.config.deadline_s
+        if kind == "look":  # its decisions take what the model takes (measured at warm-up)
+            limit += self.decision_allowance_s() * int(params.get("max_looks") or 1)
         deadline_s = limit if deadline_s is None else min(float(deadline_s), limit)
         job = Job(kind, params, time.monotonic() + deadline_s, id=next(self._ids))
         try:
@@ -246,10 +241,11 @@ class Service:
     def call(self, kind: str, params: dict[str, Any], deadline_s: float | None = None) -> dict[str, Any]:
         """Submit and wait for the answer; raises the job's ServiceError."""
         job = self.submit(kind, params, deadline_s)
-        # The worker always answers; the cap only guards against a worker that died.
-        grace = self.config.move_timeout_s + 10
-        if not job.done.wait(timeout=max(job.remaining_s(), 0) + grace):
-            raise DeadlineExceeded(f"request {job.id} got no answer in time", fix="see GET /v1/status")
+        # The worker always answers; the cap only guards against a worker that died. A homing job's
+        # deadline grows to what the firmware needs (`_extend`), so wait on the current one.
+        while not job.done.wait(timeout=max(job.remaining_s(), 0) + 10):
+            if job.remaining_s() + 10 <= 0:
+                raise DeadlineExceeded(f"request {job.id} got no answer in time", fix="see GET /v1/status")
         if job.error is not None:
             raise job.error
         assert job.result is not None
@@ -290,17 +286,43 @@ class Service:
             status = mount.status()
             out["mount"] = status.to_dict()
             out["limits"] = mount.limits.to_dict()
+        out["providers"] = getattr(self.runtime, "providers_in_use", None)  # per graph (issue 16)
         return out
 
     def healthy(self) -> tuple[bool, str]:
         """(ok, reason): the worker runs and its loop went round recently."""
         if self._worker is None or not self._worker.is_alive():
             return False, "the service loop is not running"
-        budget = self.config.deadline_s + self.config.move_timeout_s + 5
+        budget = self._current_budget_s() + 5
         age = time.monotonic() - self._last_beat
         if age > budget:
             return False, f"the service loop has not gone round for {age:.0f} s"
         return True, "ok"
+
+    def decision_allowance_s(self) -> float:
+        """How long one decision may take: DECISION_MARGIN x the warm-up decision (0 unwarmed)."""
+        return 0.0 if self.decision_s is None else DECISION_MARGIN * self.decision_s
+
+    @contextlib.contextmanager
+    def vouching(self, seconds: float) -> Iterator[None]:
+        """While one blocking stage runs (a decision), keep the watchdog fed, for `seconds` at most:
+        a stage that overruns what was measured for it stops the pings, as a stuck loop would."""
+        if seconds <= 0:
+            yield
+            return
+        done, until = threading.Event(), time.monotonic() + seconds
+
+        def keep() -> None:
+            while not done.wait(0.5) and time.monotonic() < until:
+                self._beat()
+
+        keeper = threading.Thread(target=keep, name="eyevla-vouch", daemon=True)
+        keeper.start()
+        try:
+            yield
+        finally:
+            done.set()
+            keeper.join(timeout=1.0)
 
     # ------------------------------------------------------------------ the worker
     def _beat(self) -> None:
@@ -330,7 +352,7 @@ class Service:
             if job.remaining_s() <= 0:
                 raise DeadlineExceeded(f"request {job.id} waited {t0 - job.enqueued:.1f} s in the queue, "
                                        f"past its deadline", fix="retry, or send fewer requests at once")
-            handler = {"look": self._look, "home": self._home, "move": self._move}[job.kind]
+            handler = {"look": self._looks, "home": self._home, "move": self._move}[job.kind]
             result = handler(job)
             self._finish(job, result=result)
         except ServiceError as exc:
@@ -375,7 +397,7 @@ class Service:
                     cause = error
                     error = service_error_from(FirmwareAlarm(status.alarm, port=mount.port))
                     error.__context__ = cause
-            else:
+            elif job.moved or status.state is not MountState.IDLE:  # Idle, nothing sent: no byte
                 try:
                     mount.stop()
                 except ConnectionLost as exc:
@@ -392,6 +414,7 @@ class Service:
         with self._mount_lock:
             old, self._mount = self._mount, None
             self._mount_lost = why
+        log_event("mount_lost", level="error", port=old.port if old else None, reason=why)
         if old is not None:
             _quietly(old.close)
 
@@ -408,151 +431,24 @@ class Service:
         # _closing too: a shutdown's abort can land just before _serve clears the flag for a new job.
         return self._abort.is_set() or self._closing.is_set()
 
-    def _move_timeout(self, job: Job) -> float:
-        return max(0.1, min(self.config.move_timeout_s, job.remaining_s()))
+    def _floored(self, deadline: float | None) -> float:
+        """A motion deadline from the firmware's settings, never below move_timeout_s when set."""
+        derived = deadline if isinstance(deadline, Deadline) else Deadline(None)
+        return derived.at_least(self.config.move_timeout_s)
 
-    def _execute_move(self, job: Job, mount: Mount, relative: bool, pan: float | None,
-                      tilt: float | None, zoom: float | None, clamp: bool) -> Any:
-        """Send one move, fire an armed debug fault while it runs, wait for idle within the deadline."""
-        if relative:
-            result = mount.move_by(pan or 0.0, tilt or 0.0, zoom or 0.0, clamp=clamp, wait=False)
-        else:
-            result = mount.move_to(pan, tilt, zoom, clamp=clamp, wait=False)
-        fault, self._armed_fault = self._armed_fault, None
-        if fault is not None and self._fault_injector is not None:
-            log_event("fault_injected", fault=fault, id=job.id)
-            self._fault_injector(mount, fault)
-        try:
-            pose = mount.wait_idle(self._move_timeout(job))
-        except MountTimeout as exc:
-            if job.remaining_s() <= 0:
-                raise DeadlineExceeded(f"request {job.id} ran past its deadline while moving; the mount "
-                                       f"was stopped", fix="raise deadline_s or move_timeout_s") from exc
-            raise
-        if self._stopped():
-            raise Aborted(f"request {job.id} was stopped during its move", fix="send the request again")
-        return result, pose
+    def _move_timeout(self, job: Job, deadline: float | None) -> float:
+        """The wait for one move of a request: its derived deadline, cut by the request's own."""
+        return max(0.1, min(self._floored(deadline), job.remaining_s()))
 
-    def _settle(self) -> None:
-        if self.config.settle_ms > 0:
-            time.sleep(self.config.settle_ms / 1000)
+    def _extend(self, job: Job, deadline_s: float) -> float:
+        """Let a homing request run as long as the firmware needs (a cycle cut short ends in ALARM:6)."""
+        job.deadline = max(job.deadline, time.monotonic() + deadline_s)
+        return deadline_s
 
-    def _home(self, job: Job) -> dict[str, Any]:
-        t0 = time.monotonic()
-        reopened = False
-        mount = self._mount
-        if mount is None:
-            mount = self.open_mount()
-            reopened = True
-        axes = job.params.get("axes")
-        pose = mount.home(axes, timeout=max(self._move_timeout(job), 1.0))
-        if all(mount.homed.values()):
-            self._check(job, "the move to home_pose")
-            pose = self._to_home_pose(mount, self._move_timeout(job)) or pose
-        log_event("homed", id=job.id, reopened=reopened, pose=_pose_text(pose))
-        return {"homed": mount.homed, "pose": pose.to_dict(), "reopened": reopened,
-                "timings_ms": {"total": _ms(t0)}}
-
-    def _move(self, job: Job) -> dict[str, Any]:
-        t0 = time.monotonic()
-        mount = self._require_mount()
-        p = job.params
-        result, pose = self._execute_move(job, mount, p["relative"], p.get("pan_deg"), p.get("tilt_deg"),
-                                          p.get("zoom_units"), p.get("clamp", False))
-        return {"target": result.target.to_dict(), "clamped": list(result.clamped), "pose": pose.to_dict(),
-                "timings_ms": {"total": _ms(t0)}}
-
-    def _start_pose(self, job: Job, mount: Mount, start_pose: str) -> None:
-        if start_pose == "current":
-            return
-        wide = (None, None, max(mount.limits.zoom.min, 0.0))  # widest zoom at the current pan/tilt
-        target = self.config.home_pose if start_pose == "home" else wide
-        if start_pose == "wide" and abs(mount.position().zoom_units - target[2]) < 1e-6:
-            return
-        self._execute_move(job, mount, False, *target, clamp=True)
-        self._settle()
-
-    def live_limits(self, mount: Mount) -> Any:
-        """The relative moves the soft limits still allow from the current pose, as ActionLimits."""
-        from edge.inference.grammar import ActionLimits
-
-        pose = mount.position()
-        lim = mount.limits
-        outside = [f"{axis} {pose.value(axis):g} (limits [{lim.axis(axis).min:g}, {lim.axis(axis).max:g}])"
-                   for axis in ("pan", "tilt", "zoom") if not lim.axis(axis).contains(pose.value(axis))]
-        if outside:
-            raise ServiceError(f"the mount is outside its soft limits: {', '.join(outside)}; no single "
-                               f"action is safe from here", code="outside_limits", http_status=409,
-                               fix="use start_pose 'home', or POST /v1/move to a pose inside the limits")
-        zoom_lo = max(0.0, lim.zoom.min - pose.zoom_units)  # zoom only increases
-        zoom_hi = max(zoom_lo, lim.zoom.max - pose.zoom_units)
-        return ActionLimits(pan=(lim.pan.min - pose.pan_deg, lim.pan.max - pose.pan_deg),
-                            tilt=(lim.tilt.min - pose.tilt_deg, lim.tilt.max - pose.tilt_deg),
-                            zoom=(zoom_lo, zoom_hi))
-
-    def _look(self, job: Job) -> dict[str, Any]:
-        p = job.params
-        timings: dict[str, float] = {}
-        t_all = time.monotonic()
-        mount = self._require_mount()
-        not_homed = [a for a, ok in mount.homed.items() if not ok]
-        if not_homed and (p["execute"] or p["start_pose"] != "current"):
-            raise NeedsHoming(f"axis {', '.join(not_homed)} is not homed (after an alarm, a reconnect or "
-                              f"a power cycle)", fix="POST /v1/home, then send the look again")
-        t = time.monotonic()
-        self._start_pose(job, mount, p["start_pose"])
-        timings["start_pose"] = _ms(t)
-        self._check(job, "the frame")
-        t = time.monotonic()
-        frame = self.grab()
-        before_id = self.frames.put(frame)
-        timings["frame"] = _ms(t)
-        start = mount.position()
-        limits = self.live_limits(mount)
-        self._check(job, "the decision")
-        t = time.monotonic()
-        try:
-            decision = self.runtime.decide(frame, p["instruction"], limits=limits,
-                                           action_source=p["action_source"], camera=self.camera_model,
-                                           pose=start.as_tuple())
-        except ValueError as exc:  # the runtime names the input it cannot use
-            raise BadRequest(f"the model cannot take this request: {exc}",
-                             fix="change the instruction or the action_source") from exc
-        timings["decide"] = _ms(t)
-        self.metrics.inc("eyevla_decisions_total", source=p["action_source"])
-        action = decision.action
-        out: dict[str, Any] = {
-            "id": job.id,
-            "instruction": p["instruction"],
-            "decision": decision_to_dict(decision),
-            "start_pose": start.to_dict(),
-            "executed": False,
-            "move": None,
-            "before_frame_url": f"/v1/frame.jpg?id={before_id}",
-        }
-        if p["execute"]:
-            self._check(job, "the move")
-            t = time.monotonic()
-            # clamp=True only absorbs float rounding: the grammar already kept the action in the limits.
-            result, _pose = self._execute_move(job, mount, True, action.pan_deg, action.tilt_deg,
-                                              action.zoom_units, clamp=True)
-            self._settle()
-            timings["move"] = _ms(t)
-            out["executed"] = True
-            out["move"] = {"target": result.target.to_dict(), "clamped": list(result.clamped)}
-            self._check(job, "the after-frame")
-            t = time.monotonic()
-            after = self.grab()
-            timings["after_frame"] = _ms(t)
-            out["after_frame_url"] = f"/v1/frame.jpg?id={self.frames.put(after)}"
-        final = mount.position()
-        out["final_pose"] = final.to_dict()
-        timings["total"] = _ms(t_all)
-        out["timings_ms"] = timings
-        self.metrics.observe("eyevla_look_seconds", timings["total"] / 1000)
-        log_event("look_done", id=job.id, pan=action.pan_deg, tilt=action.tilt_deg, zoom=action.zoom_units,
-                  executed=p["execute"], ms=timings["total"], decide_ms=timings["decide"])
-        return out
+    def _current_budget_s(self) -> float:
+        """How long the worker may stay in one request: deadline_s, or the current one's if longer."""
+        job, budget = self._current, self.config.deadline_s + (self.config.move_timeout_s or 0.0)
+        return budget if job is None else max(budget, job.deadline - job.enqueued)
 
 
 def _quietly(fn: Callable[[], Any]) -> None:
@@ -560,13 +456,3 @@ def _quietly(fn: Callable[[], Any]) -> None:
         fn()
     except Exception as exc:  # best effort on the way down; log it, never mask the first error
         log_event("cleanup_failed", level="warning", what=getattr(fn, "__qualname__", "?"), error=repr(exc))
-
-
-def _ms(t0: float) -> float:
-    return round((time.monotonic() - t0) * 1000, 3)
-
-
-def _pose_text(pose: Pose | None) -> str:
-    if pose is None:
-        return "unknown"
-    return f"{pose.pan_deg:.2f},{pose.tilt_deg:.2f},{pose.zoom_units:.1f}"

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import stat
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -27,6 +29,7 @@ TOKENIZER, ACTIONS, PREPROCESS, PROMPT = "tokenizer.json", "actions.json", "prep
 LM_HEAD_FP32, LM_HEAD_INT8, LM_HEAD_SCALE = "lm_head.npy", "lm_head.int8.npy", "lm_head.scale.npy"
 QUANTIZATIONS = ("fp32", "int8")
 _REQUIRED = (VISION, EMBED, DECODER, TOKENIZER, ACTIONS, PREPROCESS, PROMPT)
+FILE_MODE, DIR_MODE = 0o644, 0o755  # every user may read a bundle: the daemon runs as its own user
 
 
 class BundleError(ValueError):
@@ -242,7 +245,39 @@ def write_manifest(directory: str | Path, fields: Mapping[str, Any]) -> dict[str
     files = {p.name: sha256_file(p) for p in sorted(root.iterdir()) if p.is_file() and p.name != MANIFEST}
     manifest = {"format": FORMAT, **fields, "files": files}
     (root / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
+    set_bundle_modes(root)
     return manifest
+
+
+def set_bundle_modes(directory: str | Path) -> None:
+    """Make the bundle readable by any user: files FILE_MODE (0644), the directory DIR_MODE (0755).
+
+    onnx writes external data files 0600 and mkdtemp makes directories 0700; after `sudo cp -r` those
+    would be root's alone, and the daemon's service user could not read its weights.
+    """
+    root = Path(directory)
+    for p in root.iterdir():
+        if p.is_file() and not p.is_symlink():
+            os.chmod(p, FILE_MODE)
+    os.chmod(root, DIR_MODE)
+
+
+def check_readable_by_all(root: Path, names: Sequence[str]) -> None:
+    """BundleError naming the first bundle file (or the directory) that another user cannot read.
+
+    The daemon runs as its own service user, so a file only its owner may read (0600, as onnx writes
+    external data) would fail there, after the copy, even though the owner can open it."""
+    fix = (f"run `sudo chmod -R a+rX {root}` (or rebuild it: eyevla-export writes 0644 files in a "
+           f"0755 directory)")
+    mode = stat.S_IMODE(root.stat().st_mode)
+    if mode & 0o005 != 0o005:
+        raise BundleError(f"{root}: directory mode {mode:04o} keeps other users (the service user) out; "
+                          f"{fix}")
+    for name in names:
+        mode = stat.S_IMODE((root / name).stat().st_mode)
+        if not mode & 0o004:
+            raise BundleError(f"{root / name}: mode {mode:04o} keeps other users (the service user) from "
+                              f"reading it; {fix}")
 
 
 class Bundle:
@@ -296,10 +331,13 @@ class Bundle:
         if unlisted:
             raise BundleError(f"{root / unlisted[0]}: not listed in manifest.json, so it cannot be verified "
                               f"(a graph may read it); copy the bundle again or rebuild it")
+        for name in files:
+            if not (root / name).is_file():
+                raise BundleError(f"{root / name}: missing from the bundle; copy the whole bundle directory "
+                                  f"again")
+        check_readable_by_all(root, [MANIFEST, *files])
         for name, digest in files.items():
             fpath = root / name
-            if not fpath.is_file():
-                raise BundleError(f"{fpath}: missing from the bundle; copy the whole bundle directory again")
             try:
                 actual = sha256_file(fpath) if verify_hashes else digest
             except OSError as exc:  # e.g. a file the service user may not read
@@ -320,6 +358,18 @@ class Bundle:
     def quantization(self) -> str:
         """"fp32" or "int8"."""
         return str(self.manifest["quantization"]["mode"])
+
+    @property
+    def weight_format(self) -> str:
+        """How the decoder's linear layers are stored: "fp32", "int8" (dynamic, MatMulInteger),
+        "nbits8" or "nbits4" (MatMulNBits). Bundles from before the record say it in `decoder`."""
+        quant = self.manifest["quantization"]
+        if "weight_format" in quant:
+            return str(quant["weight_format"])
+        if self.quantization == "fp32":
+            return "fp32"
+        decoder = quant.get("decoder")
+        return "nbits8" if isinstance(decoder, dict) and decoder.get("bits") == 8 else "int8"
 
     @property
     def model_id(self) -> str:

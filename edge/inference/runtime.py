@@ -16,6 +16,7 @@ Device side: onnxruntime, numpy, tokenizers; never torch.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -30,8 +31,16 @@ from edge.inference.bundle import Bundle
 from edge.inference.generate import DecoderRunner, EmbedRunner, GenerationResult, Sampling, generate
 from edge.inference.grammar import ActionLimits, OutputGrammar, corner_separator_tokens
 from edge.inference.preprocess import PreparedImage, build_prompt_ids, prepare_image, rope_position_ids
+from edge.inference.providers import (
+    ProviderError,
+    check_available,
+    check_target,
+    open_session,
+    parse_providers,
+)
 
 ACTION_SOURCES = ("model", "geometry", "check")
+_log = logging.getLogger("eyevla.inference")
 MAX_NEW_TOKENS = 128  # the grammar's longest output is ~60 tokens
 
 
@@ -140,27 +149,15 @@ def session_options(threads: int | None = None, inter_threads: int | None = 1, s
     return opts
 
 
-def resolve_providers(providers: Sequence[str | tuple[str, Mapping[str, Any]]] | None) -> list:
-    """The execution providers to ask for, checked against what this onnxruntime build has.
-
-    None = CPU. Names or (name, options) pairs pass through (CUDA/TensorRT on a Jetson, OpenVINO on a
-    NUC, when installed); CPU is always appended as the fallback. ValueError names a missing one.
-    """
+def resolve_providers(providers: Any) -> list:
+    """The execution providers to ask onnxruntime for (names or (name, options) entries), parsed
+    (`edge.inference.providers` syntax) and checked against this build. None = CPU. Unlike before,
+    the CPU is NOT appended: list `cpu` to accept a fallback (see `providers.open_session`)."""
     import onnxruntime as ort
 
-    if not providers:
-        return ["CPUExecutionProvider"]
-    available = ort.get_available_providers()
-    out: list = []
-    for p in providers:
-        name = p[0] if isinstance(p, tuple) else p
-        if name not in available:
-            raise ValueError(f"execution provider {name!r} is not in this onnxruntime build (available: "
-                             f"{available}); install the matching onnxruntime package or drop it")
-        out.append(p)
-    if "CPUExecutionProvider" not in [p[0] if isinstance(p, tuple) else p for p in out]:
-        out.append("CPUExecutionProvider")
-    return out
+    specs = parse_providers(providers)
+    check_available(specs, ort.get_available_providers())
+    return [p.entry() for p in specs] or ["CPUExecutionProvider"]
 
 
 class _GrammarHead:
@@ -243,30 +240,48 @@ class Runtime:
              forced_runs: bool = True, spin: bool = True) -> Runtime:
         """Open and verify a bundle (BundleError names the file at fault) and create its ORT sessions.
 
-        `threads`: intra-op threads per session (None = onnxruntime's default); `providers`: execution
-        providers (None = CPU; names or (name, options) pass through); `forced_runs`: append forced
-        tokens in one decoder call (on by default; off = one call per token, for comparison); `spin`:
-        let idle ORT threads busy-wait (see `session_options`); `verify`: check every sha256.
+        `threads`: intra-op threads per session (None = onnxruntime's default); `providers`: `--providers`
+        text, a list of entries, or (name, options) pairs (None = CPU; see `edge.inference.providers`:
+        no silent CPU fallback, the bundle's target checked); `forced_runs`: append forced tokens in
+        one decoder call (on by default; off = one call per token, for comparison); `spin`: let idle
+        ORT threads busy-wait (see `session_options`); `verify`: check every sha256.
         """
         import onnxruntime as ort
 
+        specs = parse_providers(providers)
+        check_available(specs, ort.get_available_providers())
         bundle = Bundle.load(bundle_dir, verify_hashes=verify)
-        opts = session_options(threads, inter_threads, spin)
-        chosen = resolve_providers(providers)
-        sessions = {}
+        check_target(bundle.manifest, specs)
+        sessions, placement = {}, {}
         for key, path in (("vision", bundle.vision_path), ("embed", bundle.embed_path),
                           ("decoder", bundle.decoder_path)):
             try:
-                sessions[key] = ort.InferenceSession(str(path), sess_options=opts, providers=chosen)
+                sessions[key], placed = open_session(
+                    path, specs, lambda: session_options(threads, inter_threads, spin), key)
+            except ProviderError:
+                raise
             except Exception as exc:  # ORT raises its own exception types; name the file
                 raise ValueError(f"{path}: onnxruntime cannot load it ({exc}); rebuild the bundle") from exc
-        return cls(bundle, sessions, forced_runs=forced_runs)
+            placement[key] = placed.nodes
+        rt = cls(bundle, sessions, forced_runs=forced_runs)
+        rt._placement = placement
+        _log.info(f"event=providers {' '.join(f'{k}={v!r}' for k, v in rt.providers_in_use.items())}")
+        return rt
 
     # ------------------------------------------------------------------ pieces
     @property
     def input_size(self) -> tuple[int, int]:
         """The model input (width, height) in pixels that frames are resized to."""
         return self.bundle.preprocess.width, self.bundle.preprocess.height
+
+    @property
+    def providers_in_use(self) -> dict[str, dict[str, Any]]:
+        """Per graph: the providers its session holds (most preferred first) and, where they were
+        counted, the nodes each runs (-1: all of them, not counted). For `/v1/status` and the logs."""
+        sessions = {"vision": self._vision, "embed": self._embed_session, "decoder": self._decoder_session}
+        placement = getattr(self, "_placement", {})
+        return {k: {"providers": list(s.get_providers()), "nodes": dict(placement.get(k, {}))}
+                for k, s in sessions.items()}
 
     @property
     def decoder_calls_total(self) -> int:

@@ -5,6 +5,7 @@ zoom 0), square pixels, optical centre at the image centre, spanning `hfov_deg` 
 view of the mount is then a homography of it (`edge.geometry.view_homography`). Objects are
 axis-aligned boxes in scene pixels; the virtual camera projects them into each frame.
 
+`board_scene(board, width_mm, distance_m)` puts a printed calibration board in a generated room.
 `generate_scene(seed)` paints a textured scene (multi-scale noise plus many small shapes, so phase
 correlation and feature matching have something to hold on to) wide enough that pans of ±30° and tilts
 of ±20° from the centre stay inside it at zoom 0 (for a 4:3 camera of up to 65° HFOV), with labelled
@@ -235,3 +236,35 @@ def generate_scene(seed: int = 0, *, n_objects: int = 8, scale: float = 1.0,
         _draw_object(img, rng, box, str(label))
         objects.append(SceneObject(str(label), tuple(float(c) for c in box)))
     return Scene(img, GENERATED_HFOV_DEG, tuple(objects))
+
+
+# ---------------------------------------------------------------------------------- a printed board
+BOARD_SCENE_HFOV_DEG = 100.0
+
+
+def board_scene(board: np.ndarray, board_width_mm: float, distance_m: float, *, seed: int = 0,
+                focal_px: float = 1200.0) -> Scene:
+    """A calibration board (a print's image, e.g. a ChArUco board) facing the mount at `distance_m`,
+    in a generated textured room of 100° HFOV.
+
+    The board is centred on the base pose's axis and spans 2·atan(width / 2·distance) horizontally.
+    `focal_px` is the scene image's focal length: it bounds how sharp a zoomed-in view of the board
+    stays (1200 px keeps a 320-px view at 57° sharp to about 4x). No objects are labelled.
+    """
+    if not (board_width_mm > 0 and distance_m > 0 and focal_px > 0):
+        raise SceneError(f"board width {board_width_mm} mm, distance {distance_m} m and focal {focal_px} px "
+                         f"must be > 0")
+    half_angle = math.atan(board_width_mm / 1000.0 / 2.0 / distance_m)
+    width = round(2 * focal_px * math.tan(math.radians(BOARD_SCENE_HFOV_DEG) / 2.0))
+    height = round(width * 0.75)
+    board_w = round(2 * focal_px * math.tan(half_angle))
+    if board_w >= 0.9 * width:
+        raise SceneError(f"a {board_width_mm} mm board at {distance_m} m fills the whole scene: move it "
+                         f"further away")
+    img = _textured_background(np.random.default_rng(seed), width, height)
+    grey = board if board.ndim == 3 else cv2.cvtColor(board, cv2.COLOR_GRAY2BGR)
+    board_h = round(board_w * grey.shape[0] / grey.shape[1])
+    grey = cv2.resize(grey, (board_w, board_h), interpolation=cv2.INTER_AREA)
+    x0, y0 = (width - board_w) // 2, (height - board_h) // 2
+    img[y0:y0 + board_h, x0:x0 + board_w] = grey
+    return Scene(img, BOARD_SCENE_HFOV_DEG, ())

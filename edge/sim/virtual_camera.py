@@ -10,11 +10,16 @@ Source strings (`open_camera("sim:…")`):
 
     sim:generate?seed=1&objects=8           a generated, textured scene with labelled objects
     sim:scene.png?hfov=58&units_per_x=85    a scene image (+ scene.json with its FOV and objects)
+    sim:board.json?distance=1.2             a printed calibration board (the .json that
+                                            `eyevla-edge calibrate target` writes, naming its image
+                                            and width_mm) facing the mount at `distance` metres
 
 Keys: hfov, vfov (truth FOV at zoom 0, degrees), w, h (frame pixels), units_per_x (zoom units per 1x
 of magnification), zoom_max (units), cx, cy (principal point minus frame centre, pixels, right/down),
 noise (Gaussian sigma, grey levels), blur (Gaussian sigma, pixels), seed, objects, scene_scale
-(generated scenes), scene_hfov (image scenes).
+(generated scenes), scene_hfov (image scenes), distance (board scenes, metres; default 1), k1 (radial
+lens distortion, OpenCV's model x_d = x_u·(1 + k1·r²) in normalised coordinates, at every zoom; the
+target boxes ignore it).
 """
 
 from __future__ import annotations
@@ -44,12 +49,12 @@ from edge.geometry import (
     opencv_homography,
     view_homography,
 )
-from edge.sim.scene import Scene, generate_scene
+from edge.sim.scene import Scene, SceneError, board_scene, generate_scene
 
 SPEC_KEYS: dict[str, type] = {
     "hfov": float, "vfov": float, "w": int, "h": int, "units_per_x": float, "zoom_max": float,
     "cx": float, "cy": float, "noise": float, "blur": float, "seed": int, "objects": int,
-    "scene_scale": float, "scene_hfov": float,
+    "scene_scale": float, "scene_hfov": float, "distance": float, "k1": float,
 }
 
 
@@ -59,6 +64,25 @@ def _generated(seed: int, n_objects: int, scale: float) -> Scene:
     scene = generate_scene(seed, n_objects=n_objects, scale=scale)
     scene.image.flags.writeable = False
     return scene
+
+
+def _board(path: str, distance_m: float, seed: int) -> Scene:
+    """A board scene from a board description (.json with `image` and `width_mm`)."""
+    import json
+    from pathlib import Path
+
+    desc = Path(path)
+    try:
+        meta = json.loads(desc.read_text(encoding="utf-8"))
+        image_path = desc.with_name(str(meta["image"]))
+        width_mm = float(meta["width_mm"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise SceneError(f"board {desc} cannot be read ({exc}): write it with "
+                         f"`eyevla-edge calibrate target --out board.png`") from None
+    image = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise SceneError(f"board image {image_path} (named in {desc}) is missing or not an image")
+    return board_scene(image, width_mm, distance_m, seed=seed)
 
 
 def parse_sim_spec(spec: str) -> tuple[str, dict[str, Any]]:
@@ -82,6 +106,17 @@ def parse_sim_spec(spec: str) -> tuple[str, dict[str, Any]]:
     return (scene or "generate", options)
 
 
+def camera_model_from_options(opt: dict[str, Any]) -> CameraModel:
+    """The truth camera a spec's options describe (`parse_sim_spec`'s second value); defaults for
+    the keys it lacks."""
+    return CameraModel(
+        hfov_deg=opt.get("hfov", DEFAULT_HFOV_DEG), vfov_deg=opt.get("vfov"),
+        width_px=opt.get("w", 640), height_px=opt.get("h", 480),
+        zoom_table=linear_zoom_table(opt.get("units_per_x", DEFAULT_UNITS_PER_X),
+                                     opt.get("zoom_max", DEFAULT_ZOOM_MAX_UNITS)),
+        offset_x_px=opt.get("cx", 0.0), offset_y_px=opt.get("cy", 0.0))
+
+
 class VirtualPTZCamera(FrameSource):
     """Renders `scene` as the truth `camera` sees it at `pose_source()` (or at `self.pose`).
 
@@ -92,9 +127,13 @@ class VirtualPTZCamera(FrameSource):
 
     def __init__(self, scene: Scene, camera: CameraModel | None = None, *,
                  pose_source: Callable[[], Any] | None = None, noise: float = 0.0, blur: float = 0.0,
-                 seed: int = 0, name: str = "virtual camera"):
+                 seed: int = 0, name: str = "virtual camera", k1: float = 0.0):
         if noise < 0 or blur < 0:
             raise ValueError(f"noise ({noise}) and blur ({blur}) must be >= 0")
+        if not -0.5 <= k1 <= 0.5:
+            raise ValueError(f"k1 ({k1}) must lie in [-0.5, 0.5] (radial distortion)")
+        self.k1 = float(k1)
+        self._distortion_maps: dict[float, tuple[np.ndarray, np.ndarray, int]] = {}
         self.scene = scene
         self.camera_model = camera if camera is not None else CameraModel()
         self.pose_source = pose_source
@@ -119,12 +158,7 @@ class VirtualPTZCamera(FrameSource):
             raise ValueError(f"virtual camera {spec!r}: give the camera model or the keys "
                              f"{sorted(camera_keys)}, not both")
         if camera is None:  # checked before the (slower) scene is built or read
-            camera = CameraModel(
-                hfov_deg=opt.get("hfov", DEFAULT_HFOV_DEG), vfov_deg=opt.get("vfov"),
-                width_px=opt.get("w", 640), height_px=opt.get("h", 480),
-                zoom_table=linear_zoom_table(opt.get("units_per_x", DEFAULT_UNITS_PER_X),
-                                             opt.get("zoom_max", DEFAULT_ZOOM_MAX_UNITS)),
-                offset_x_px=opt.get("cx", 0.0), offset_y_px=opt.get("cy", 0.0))
+            camera = camera_model_from_options(opt)
         if opt.get("noise", 0.0) < 0 or opt.get("blur", 0.0) < 0:
             raise ValueError(f"virtual camera {spec!r}: noise and blur must be >= 0")
         if scene_part == "generate":
@@ -132,13 +166,16 @@ class VirtualPTZCamera(FrameSource):
                 raise ValueError(f"virtual camera {spec!r}: scene_hfov is for image scenes; a generated "
                                  f"scene has its own")
             scene = _generated(seed, opt.get("objects", 8), opt.get("scene_scale", 1.0))
+        elif scene_part.endswith(".json"):
+            scene = _board(scene_part, opt.get("distance", 1.0), seed)
         else:
             for key in ("objects", "scene_scale"):
                 if key in opt:
                     raise ValueError(f"virtual camera {spec!r}: {key} is only for sim:generate")
             scene = Scene.load(scene_part, hfov_deg=opt.get("scene_hfov"))
         return cls(scene, camera, pose_source=pose_source, noise=opt.get("noise", 0.0),
-                   blur=opt.get("blur", 0.0), seed=seed, name=f"virtual camera {spec!r}")
+                   blur=opt.get("blur", 0.0), seed=seed, name=f"virtual camera {spec!r}",
+                   k1=opt.get("k1", 0.0))
 
     # ------------------------------------------------------------------ poses and projections
     def current_pose(self) -> Pose:
@@ -199,9 +236,12 @@ class VirtualPTZCamera(FrameSource):
         scene image is black."""
         pose = self._pose_or_current(pose)
         size = (self.camera_model.width_px, self.camera_model.height_px)
-        img = cv2.warpPerspective(self.scene.image, opencv_homography(self.homography(pose)), size,
-                                  flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                  borderValue=(0, 0, 0))
+        if self.k1:
+            img = self._render_distorted(pose)
+        else:
+            img = cv2.warpPerspective(self.scene.image, opencv_homography(self.homography(pose)), size,
+                                      flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                      borderValue=(0, 0, 0))
         if self.blur > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.blur)
         if self.noise > 0:
@@ -209,6 +249,34 @@ class VirtualPTZCamera(FrameSource):
                 grain = self._rng.standard_normal(img.shape, dtype=np.float32) * self.noise
             img = np.clip(img.astype(np.float32) + grain, 0, 255).astype(np.uint8)
         return img
+
+    def _render_distorted(self, pose: Pose) -> np.ndarray:
+        """The ideal view rendered with a border, then resampled through the radial distortion."""
+        map_x, map_y, pad = self._distortion_map(pose[2])
+        w, h = self.camera_model.width_px, self.camera_model.height_px
+        shift = np.array([[1.0, 0.0, pad], [0.0, 1.0, pad], [0.0, 0.0, 1.0]])
+        ideal = cv2.warpPerspective(self.scene.image, shift @ opencv_homography(self.homography(pose)),
+                                    (w + 2 * pad, h + 2 * pad), flags=cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+        return cv2.remap(ideal, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    def _distortion_map(self, zoom: float) -> tuple[np.ndarray, np.ndarray, int]:
+        """For each (distorted) frame pixel, where it lies in the padded ideal view (cached per zoom)."""
+        key = round(zoom, 6)
+        if key not in self._distortion_maps:
+            cam = self.camera_model
+            w, h = cam.width_px, cam.height_px
+            pad = max(w, h) // 4
+            (fx, fy), (pu, pv) = cam.focal_px(zoom), cam.principal_point_px
+            k = np.array([[fx, 0.0, pu], [0.0, fy, pv], [0.0, 0.0, 1.0]])  # OpenCV's (y down)
+            grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), -1)
+            ideal = cv2.undistortPoints(grid.reshape(-1, 1, 2), k, np.array([self.k1, 0.0, 0.0, 0.0]),
+                                        P=k).reshape(h, w, 2)
+            if len(self._distortion_maps) > 64:
+                self._distortion_maps.clear()
+            self._distortion_maps[key] = ((ideal[..., 0] + pad).astype(np.float32),
+                                          (ideal[..., 1] + pad).astype(np.float32), pad)
+        return self._distortion_maps[key]
 
     def read_latest(self, max_age_ms: float | None = None, timeout_s: float = DEFAULT_TIMEOUT_S) -> Frame:
         """A frame rendered now at the current pose (always fresh); the pose is in `Frame.pose`."""

@@ -13,6 +13,9 @@ Layers, one job each (Klipper's host style), one module each:
   alarm recovery Grbl needs (wait for "[MSG:Reset to continue]", reset, re-read the position,
   un-home);
 - `probe` (`SwitchProbe`): calibration's drive into a limit switch;
+- `switches` (`SwitchRelease`): homing again when an axis rests on a limit switch (ALARM:8): the
+  one narrow use of `$X`, with `$20`/`$21` off for a short jog back and restored in a `finally`;
+- `timing` (`GrblTiming`): move and homing estimates from `$110`-`$132`, `$24`-`$27`;
 - `mount` (`GrblMount`): the `Mount` interface: connect, `$$`, soft limits vs travel, homing,
   moves, status, stop.
 Moves are `G53 G0` lines to absolute machine targets, so `!` (feed hold) and `~` (resume) work and

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 import queue
 import threading
 from typing import Any
@@ -12,6 +13,8 @@ import serial
 from firmware_bridge.errors import (
     ConnectionLost,
 )
+
+log = logging.getLogger(__name__)
 
 _LOST = object()  # queued by the reader when the port goes away
 _MAX_LINE = 512  # bytes without a newline before the reader gives up on a line (garbage)
@@ -73,3 +76,26 @@ class GrblLink:
             self._port.close()
         if self._thread is not threading.current_thread():
             self._thread.join(timeout=1.0)
+
+
+def keep_dtr_on_close(port: serial.SerialBase) -> None:
+    """Clear HUPCL on a POSIX serial port, so closing it does not drop DTR.
+
+    An Arduino-based Grbl board resets on a DTR edge and forgets its homing. Linux drops DTR on
+    close while HUPCL is set (the default) and raises it on the next open: every reconnect (a CLI
+    call, a daemon restart) would reset the board. With HUPCL cleared DTR stays up between opens;
+    the first open after plugging the board in still resets it (nothing in software prevents that).
+    """
+    fileno = getattr(port, "fileno", None)
+    if fileno is None:
+        return  # a pyserial URL handler (socket://, loop://): no modem lines
+    try:
+        import termios
+
+        fd = fileno()
+        attrs = termios.tcgetattr(fd)
+        if attrs[2] & termios.HUPCL:
+            attrs[2] &= ~termios.HUPCL
+            termios.tcsetattr(fd, termios.TCSANOW, attrs)
+    except (ImportError, OSError, ValueError, AttributeError) as exc:  # not a tty, or not POSIX
+        log.debug("%s: HUPCL left as it is (%s)", getattr(port, "port", "?"), exc)

@@ -12,6 +12,7 @@ a repeated line is harmless.
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import math
 import threading
@@ -21,6 +22,7 @@ from typing import Any
 
 import serial
 
+from firmware_bridge.deadlines import describe_timeout
 from firmware_bridge.errors import (
     ConnectionLost,
     FirmwareAlarm,
@@ -31,9 +33,10 @@ from firmware_bridge.errors import (
     MountTimeout,
     NoResponse,
     NotHomedError,
+    PortBusy,
 )
 from firmware_bridge.grbl.axes import AxisMap
-from firmware_bridge.grbl.link import GrblLink
+from firmware_bridge.grbl.link import GrblLink, keep_dtr_on_close
 from firmware_bridge.grbl.probe import SwitchProbe
 from firmware_bridge.grbl.protocol import (
     RT_CYCLE_START,
@@ -48,12 +51,15 @@ from firmware_bridge.grbl.protocol import (
     parse_setting,
 )
 from firmware_bridge.grbl.session import GrblSession
+from firmware_bridge.grbl.switches import SwitchRelease
+from firmware_bridge.grbl.timing import GrblTiming
 from firmware_bridge.mount import AXES, AxisLimits, Mount, MountState, MountStatus, Pose, SoftLimits
+from firmware_bridge.ports import busy_message, permission_hint
 
 log = logging.getLogger(__name__)
 
 
-class GrblMount(SwitchProbe, GrblSession, Mount):
+class GrblMount(SwitchProbe, SwitchRelease, GrblSession, GrblTiming, Mount):
     """A `Mount` driven by Grbl 1.1. Open with `GrblMount.open(url)` or `open_mount(url)`.
 
     `simulator` is the `GrblSimulator` when opened with `sim://` (else None).
@@ -128,15 +134,23 @@ class GrblMount(SwitchProbe, GrblSession, Mount):
         owned = simulator if owns_simulator else None
         path = simulator.path if simulator is not None else url
         try:
-            port = serial.serial_for_url(path, baudrate=baudrate, timeout=0.05, write_timeout=2.0)
+            # exclusive: an advisory lock, so a second eyevla-edge (or anything using pyserial's lock)
+            # on this port is refused instead of eating the daemon's replies
+            port = serial.serial_for_url(path, baudrate=baudrate, timeout=0.05, write_timeout=2.0,
+                                         exclusive=True)
         except (serial.SerialException, OSError, ValueError) as exc:
             if owned is not None:
                 owned.close()
+            if "exclusively lock" in str(exc):
+                raise PortBusy(busy_message(path), port=url) from None
+            if getattr(exc, "errno", None) == errno.EACCES or isinstance(exc, PermissionError):
+                raise ConnectionLost(permission_hint(path), port=url) from None
             raise ConnectionLost(
                 f"cannot open {url}: {exc}: check the path (eyevla-edge find-port) and that no other "
                 f"program holds the port",
                 port=url,
             ) from None
+        keep_dtr_on_close(port)
         mount = cls(GrblLink(port, url), limits, **opts)
         mount.simulator = simulator
         mount._owned_simulator = owned
@@ -176,11 +190,32 @@ class GrblMount(SwitchProbe, GrblSession, Mount):
                 self._pump_one(min(deadline, next_probe))
             if self._banner_seen:
                 self._settle(0.05)  # the lock message follows the banner
+            if self._status is not None and self._status.state in ("Hold", "Door"):
+                self._clear_stray_hold("on connect")  # a held Grbl answers no line, `$I` included
             self._identify()
             self.settings = self.read_settings()
             self._configure(self.settings)
             self._read_status()
             self._expect_reset = False
+            # an in-process sim:// simulator always greets its first client: no restart to warn about
+            booted = self._banner_seen and not reset_sent and self._owned_simulator is None
+            self._adopt_firmware_homing(board_restarted=booted)
+
+    def _adopt_firmware_homing(self, board_restarted: bool) -> None:
+        """Take the homed state from the firmware: with homing enabled ($22=1) Grbl 1.1 starts in an
+        alarm lock and leaves it only by `$H` (or an explicit `$X`, which this bridge sends only in its
+        switch recovery, right before a `$H`), and a reset or power loss locks it again. So a board
+        that answers anything but Alarm on connect was homed and still knows its position."""
+        if board_restarted:
+            log.warning("%s: Grbl printed its start-up banner on connect: it has just booted, or it reset "
+                        "when the port was opened (an Arduino resets on a DTR edge; this bridge keeps DTR up "
+                        "between opens, but the first open after plugging in resets it). To keep homing "
+                        "across reconnects on such a board, disable its auto-reset (a 10 uF capacitor from "
+                        "RESET to GND, or the RESET-EN jumper)", self.port)
+        state = self._status.state if self._status is not None else ""
+        if self._homing_enabled and state and state != "Alarm" and not self._needs_recovery:
+            self._homed = dict.fromkeys(AXES, True)
+            log.info("%s: the firmware is homed (state %s with $22=1): no homing needed", self.port, state)
 
     def _identify(self) -> None:
         try:
@@ -281,7 +316,8 @@ class GrblMount(SwitchProbe, GrblSession, Mount):
         with self._io:
             self._homing_active = True
             try:
-                self._command(line, timeout=timeout)
+                self._clear_stray_hold("before homing")  # a held Grbl never starts the cycle
+                self._home_line(line, axes, timeout)  # backs an axis off a switch on ALARM:8
             except FirmwareError as exc:
                 if exc.code == 3 and letters:
                     raise HomingError(
@@ -298,8 +334,8 @@ class GrblMount(SwitchProbe, GrblSession, Mount):
                 with contextlib.suppress(MountError):
                     self._recover()
                 raise MountTimeout(
-                    f"homing on {self.port} did not finish within {timeout:g} s: aborted with a reset; "
-                    f"check the limit switches, or pass a longer timeout",
+                    f"homing on {self.port} did not finish within {describe_timeout(timeout)}: aborted "
+                    f"with a reset; check the limit switches, or pass a longer timeout",
                     port=self.port,
                 ) from None
             finally:
@@ -324,6 +360,7 @@ class GrblMount(SwitchProbe, GrblSession, Mount):
             self._move_mark = self._alarm_count
             self._target = target
             line = f"G53 G0 {words}"
+            self._note_motion({a: self.axes[a].to_machine(target.value(a)) for a in moving})
             try:
                 try:
                     self._command(line)
@@ -370,8 +407,8 @@ class GrblMount(SwitchProbe, GrblSession, Mount):
                 with contextlib.suppress(MountError):
                     self.stop()
                 raise MountTimeout(
-                    f"mount on {self.port} not idle after {timeout:g} s (state {report.state}): motion "
-                    f"stopped; check for a stalled axis or a feed hold, or pass a longer timeout",
+                    f"mount on {self.port} not idle after {describe_timeout(timeout)} (state "
+                    f"{report.state}): motion stopped; check for a stalled axis or a feed hold",
                     port=self.port,
                 )
             time.sleep(self.poll_s)
@@ -442,36 +479,16 @@ class GrblMount(SwitchProbe, GrblSession, Mount):
         self._write(RT_CYCLE_START)
 
     def stop(self) -> None:
-        """Feed hold, wait until stopped, then reset to drop the queue; the position stays known.
+        """Stop now and drop every queued move; Grbl is left Idle (or Alarm), never in a hold.
 
-        During homing (which ignores a feed hold) a reset aborts the cycle instead (ALARM:6).
+        Idle with no move of ours outstanding: nothing is sent. Moving: feed hold, wait for the
+        hold to complete, then a reset that keeps the position and the homing (Grbl 1.1). During
+        homing (which ignores a feed hold) a reset aborts the cycle instead (ALARM:6).
         """
         if self._homing_active:
             self._write(RT_RESET)
             return
-        with self._io:
-            self._check_link()
-            self._write(RT_FEED_HOLD)
-            deadline = time.monotonic() + self.reply_timeout_s
-            while True:
-                report = self._read_status()
-                holding = report.state == "Hold" and report.substate == 0
-                if holding or report.state in ("Idle", "Alarm"):
-                    break
-                if time.monotonic() > deadline:
-                    raise MountTimeout(
-                        f"{self.port} did not stop within {self.reply_timeout_s:g} s", port=self.port
-                    )
-                time.sleep(self.poll_s)
-            self._target = None
-            if holding:  # a reset after a completed hold keeps the position (Grbl 1.1)
-                self._expect_reset = True
-                self._awaiting_banner = True
-                self._write(RT_RESET)
-                while self._awaiting_banner and self._pump_one(deadline) is not None:
-                    pass
-                if self._needs_recovery:
-                    self._recover()
+        self._halt()
 
     def close(self) -> None:
         if getattr(self, "_closed", False):

@@ -98,6 +98,7 @@ class SwitchProbe:
         line = f"$J=G53 {amap.letter}{format_number(amap.to_machine(end))} F{format_number(feed)}"
         mark = self._alarm_count
         self._target = None
+        self._note_motion({axis: amap.to_machine(end)})
         try:
             self._command(line)
             while True:

@@ -20,11 +20,13 @@ RT_RESET = b"\x18"
 RT_JOG_CANCEL = b"\x85"
 
 RX_BUFFER_SIZE = 128  # bytes of Grbl's serial receive buffer (an Arduino Uno build)
-LINE_BUFFER_SIZE = 80  # characters of one line Grbl can parse; longer lines get error:11
+LINE_BUFFER_SIZE = 80  # Grbl's line buffer: a line whose stripped form (`strip_line`) has this
+# many characters or more gets error:11
 
 MSG_RESET_TO_CONTINUE = "[MSG:Reset to continue]"
 MSG_UNLOCK = "[MSG:'$H'|'$X' to unlock]"
 MSG_UNLOCKED = "[MSG:Caution: Unlocked]"
+MSG_CHECK_LIMITS = "[MSG:Check Limits]"  # after a reset or power-up with a limit pin engaged ($21=1)
 
 ERROR_CODES: dict[int, str] = {
     1: "expected command letter",
@@ -78,6 +80,41 @@ ALARM_CODES: dict[int, str] = {
 }
 HOMING_ALARMS = frozenset({6, 7, 8, 9})
 CRITICAL_ALARMS = frozenset({1, 2})  # Grbl waits for "[MSG:Reset to continue]" then a reset
+
+# Grbl's modal groups (gcode.c): two words of one group in a block are error:21. Keys are words as
+# `f"{letter}{value:g}"` writes them ("G0", "G38.2", "M5").
+MODAL_GROUPS: dict[str, str] = {
+    **dict.fromkeys(("G0", "G1", "G2", "G3", "G38.2", "G38.3", "G38.4", "G38.5", "G80"), "motion"),
+    **dict.fromkeys(("G4", "G10", "G28", "G28.1", "G30", "G30.1", "G53", "G92", "G92.1"), "non-modal"),
+    **dict.fromkeys(("G17", "G18", "G19"), "plane"),
+    **dict.fromkeys(("G90", "G91"), "distance"),
+    **dict.fromkeys(("G91.1",), "arc distance"),
+    **dict.fromkeys(("G93", "G94"), "feed rate mode"),
+    **dict.fromkeys(("G20", "G21"), "units"),
+    **dict.fromkeys(("G40",), "cutter compensation"),
+    **dict.fromkeys(("G43.1", "G49"), "tool length offset"),
+    **dict.fromkeys(("G54", "G55", "G56", "G57", "G58", "G59"), "coordinate system"),
+    **dict.fromkeys(("G61",), "path control"),
+    **dict.fromkeys(("M0", "M1", "M2", "M30"), "stopping"),
+    **dict.fromkeys(("M3", "M4", "M5"), "spindle"),
+    **dict.fromkeys(("M7", "M8", "M9"), "coolant"),
+}
+
+_COMMENT_RE = re.compile(r"\([^)]*\)?|;.*")
+
+
+def strip_line(raw: str) -> str:
+    """A line as Grbl stores it before parsing: `(...)` and `;` comments, whitespace, control
+    characters and `/` (block delete) dropped, letters upper-cased. Its length is what counts
+    against `LINE_BUFFER_SIZE`."""
+    text = _COMMENT_RE.sub("", raw)
+    return "".join(c for c in text if c > " " and c != "/").upper()
+
+
+def line_overflows(raw: str) -> bool:
+    """True when Grbl would answer `raw` (one line, no line end) with error:11."""
+    return len(strip_line(raw)) >= LINE_BUFFER_SIZE
+
 
 BANNER_RE = re.compile(r"^Grbl (?P<version>\d+\.\d+[a-z]?)\s*\['\$' for help\]")
 SETTING_RE = re.compile(r"^\$(?P<number>\d+)=(?P<value>-?[0-9.]+)")

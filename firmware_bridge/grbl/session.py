@@ -16,6 +16,7 @@ from firmware_bridge.errors import (
     FirmwareError,
     HomingError,
     MountConfigError,
+    MountError,
     MountTimeout,
 )
 from firmware_bridge.grbl.link import _LOST
@@ -25,6 +26,7 @@ from firmware_bridge.grbl.protocol import (
     LINE_BUFFER_SIZE,
     MSG_RESET_TO_CONTINUE,
     MSG_UNLOCK,
+    RT_FEED_HOLD,
     RT_RESET,
     RT_STATUS,
     LineKind,
@@ -268,9 +270,94 @@ class GrblSession:
             raise MountTimeout(f"{self.port} did not restart after ALARM:{code}", port=self.port)
         self._settle(0.02)
         report = self._read_status()
+        if code == 1:
+            self._note_switch_trip(report.pins)  # which end a switch that stays pressed is at
         self._unhome()
         self._target = None
         return report
+
+    # ---- stopping: a feed hold that never outlives the stop ---------------------------------------
+    def _halt(self) -> None:
+        """`GrblMount.stop()` outside homing: leave Grbl Idle (or Alarm), never in a hold.
+
+        Nothing moving and nothing sent: no byte at all, because real Grbl answers a `!` on an
+        idle machine with Hold:0, where it ignores every line until a `~`. Otherwise: `!`, wait
+        until the hold is complete (decelerated, position kept), then a soft reset, which in a
+        completed hold keeps the position and drops every queued block, so a later `~` starts
+        nothing (a reset mid-motion would cost the position: ALARM:3).
+        """
+        with self._io:
+            self._catch_up()
+            report = self._read_status()
+            if report.state == "Alarm":  # the firmware has halted the motors itself
+                self._target = None
+                return
+            if report.state == "Idle" and self._target is None:
+                return
+            if not _held(report):
+                self._write(RT_FEED_HOLD)
+            self._target = None
+            self._reset_when_stopped("stop")
+
+    def _clear_stray_hold(self, when: str) -> None:
+        """Bring a firmware found in Hold or Door (another program's `!`, a stop from before) to a
+        known state: wait for it to stand still, then reset; Grbl keeps its position and state."""
+        report = self._read_status()
+        if report.state not in ("Hold", "Door"):
+            return
+        detail = f"{report.state}:{report.substate}" if report.substate is not None else report.state
+        log.warning("%s: found the firmware in %s %s: resetting it once it stands still, so no queued "
+                    "move survives (the position is kept)", self.port, detail, when)  # fmt: skip
+        self._target = None
+        self._reset_when_stopped(when)
+
+    def _reset_when_stopped(self, why: str) -> StatusReport:
+        """Wait for a completed hold (or Idle/Alarm), then soft-reset and re-read the status.
+
+        Idle counts only when two reports in a row say so: Grbl answers a `?` sent with a `!`
+        before it acts on the `!`. A hold that does not complete in time is reset anyway (the
+        position is then lost: ALARM:3, un-homed) and reported."""
+        deadline = time.monotonic() + self.reply_timeout_s
+        idle_seen = False
+        while True:
+            report = self._read_status()
+            if report.state == "Alarm":
+                return report
+            if _held(report) or (report.state == "Idle" and idle_seen):
+                break
+            idle_seen = report.state == "Idle"
+            if time.monotonic() > deadline:
+                self._reset_and_wait()
+                raise MountTimeout(
+                    f"{self.port} did not come to a stop within {self.reply_timeout_s:g} s during {why} "
+                    f"(state {report.state}): reset it, which lost the position; home again",
+                    port=self.port,
+                )
+            time.sleep(self.poll_s)
+        report = self._reset_and_wait()
+        if report.state == "Door":
+            raise MountError(
+                f"{self.port} is still in Door after a reset: the safety-door input is open "
+                f"(Pn:{report.pins or '-'}); close the door or check that input's wiring",
+                port=self.port,
+            )
+        return report
+
+    def _reset_and_wait(self) -> StatusReport:
+        """Soft reset (Ctrl-X), wait for the banner, handle an alarm it raised, re-read the status."""
+        self._expect_reset = self._awaiting_banner = True
+        self._write(RT_RESET)
+        deadline = time.monotonic() + self.reply_timeout_s
+        while self._awaiting_banner and self._pump_one(deadline) is not None:
+            pass
+        if self._awaiting_banner:
+            raise MountTimeout(f"{self.port} did not restart after a reset", port=self.port)
+        self._settle(0.02)  # "[MSG:Check Limits]" and the lock message follow the banner
+        if self._needs_recovery:
+            self._recover()
+            assert self._status_after_recovery is not None
+            return self._status_after_recovery
+        return self._read_status()
 
     def _alarm_error(self, during: str) -> FirmwareAlarm:
         if self._needs_recovery:
@@ -301,3 +388,10 @@ class GrblSession:
         if machine is None:
             return None
         return Pose(*(self.axes[a].to_mount(machine[i]) for i, a in enumerate(AXES)))
+
+
+def _held(report: StatusReport) -> bool:
+    """A completed hold: Hold:0, or Door:0/1 (the door's hold is done, the axes stand still)."""
+    if report.state == "Hold":
+        return report.substate == 0
+    return report.state == "Door" and report.substate in (0, 1)

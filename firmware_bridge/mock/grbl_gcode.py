@@ -13,12 +13,15 @@ from firmware_bridge.grbl.protocol import (
     DEFAULT_SETTINGS,
     INTEGER_SETTINGS,
     LINE_BUFFER_SIZE,
+    MODAL_GROUPS,
     MSG_UNLOCKED,
     format_setting,
+    strip_line,
 )
 from firmware_bridge.mock.grbl_model import (
     _WORD_RE,
     PLANNER_BLOCKS,
+    SUSPENDED_STATES,
     VERSION,
     _Block,
 )
@@ -29,7 +32,8 @@ class GcodeMixin:
 
     # ---- lines -------------------------------------------------------------------------------------
     def _execute_lines(self) -> None:
-        while not self._critical and self._homing is None:
+        # a suspended main loop (a hold) reads no line until `~` or a reset
+        while not self._critical and self._homing is None and self.state not in SUSPENDED_STATES:
             end = next((i for i, c in enumerate(self._rx) if c in (10, 13)), None)
             if end is None:
                 return
@@ -44,8 +48,8 @@ class GcodeMixin:
 
     def _execute(self, raw: str) -> str | None:
         """Run one line; return the reply ("ok", "error:N"), None when deferred, or "wait"."""
-        line = re.sub(r"\([^)]*\)|;.*$", "", raw).replace(" ", "").replace("\t", "").upper()
-        if len(raw) >= LINE_BUFFER_SIZE:
+        line = strip_line(raw)
+        if len(line) >= LINE_BUFFER_SIZE:  # Grbl counts what it stores, not what was sent
             return "error:11"
         if line == "":
             return "ok"  # empty lines are answered, for syncing
@@ -138,7 +142,7 @@ class GcodeMixin:
                 return "error:2"
             words.setdefault(m.group(1), []).append(float(m.group(2)))
             pos = m.end()
-        return words
+        return _repeated_words(words) or words
 
     def _target(self, words: dict[str, list[float]], relative: bool, machine: bool) -> list[float] | str:
         target = list(self._pos)
@@ -249,3 +253,16 @@ class GcodeMixin:
             self.state, self.substate = "Idle", None
         else:
             self._hold, self._cancel = True, True
+
+
+def _repeated_words(words: dict[str, list[float]]) -> str | None:
+    """error:21 for two commands of one modal group (`G90 G90`, `G0 G1`), error:25 for a value
+    word given twice (`F100 F200`; axis words are checked with the target); None when neither."""
+    for letter in "GM":
+        groups = [MODAL_GROUPS.get(f"{letter}{value:g}") for value in words.get(letter, [])]
+        known = [g for g in groups if g is not None]  # unknown words are error:20 later
+        if len(set(known)) < len(known):
+            return "error:21"
+    if any(len(values) > 1 for letter, values in words.items() if letter not in "GMXYZ"):
+        return "error:25"
+    return None

@@ -14,6 +14,18 @@ PLANNER_BLOCKS = 15
 HOMING_SEARCH_SCALAR = 1.5  # Grbl searches 1.5 x max travel for the switch
 HOMING_LOCATE_SCALAR = 5.0  # and 5 x pull-off when locating it slowly
 HARD_STOP_MM = 2.0  # the mechanism's end stop lies this far beyond each switch
+# Real-time bytes and the request each raises; Grbl acts on them between passes of its main loop
+REALTIME_BYTES: dict[int, str] = {ord("?"): "status", ord("!"): "hold", ord("~"): "cycle_start",
+                                  0x85: "jog_cancel"}  # fmt: skip
+# States in which Grbl's main loop is suspended: it reads and executes no line (no `ok`) until a
+# cycle start `~` or a reset; status requests are still answered
+SUSPENDED_STATES = frozenset({"Hold", "Door", "Sleep"})
+# Alarm timing seen on the real firmware, in seconds (the simulator multiplies them by its
+# `event_scale`: 1 by default, FAST_EVENT_SCALE with fast=True, so CI keeps the order, not the wait)
+RESET_TO_CONTINUE_DELAY_S = {1: 0.5, 2: 0.5}  # ALARM:N, then "[MSG:Reset to continue]"; a reset
+# sent in between is ignored
+BANNER_DELAY_S = {3: 0.5}  # a reset that raised ALARM:N, then the banner; bytes in between are lost
+FAST_EVENT_SCALE = 0.1
 FAST_SETTINGS: dict[int, float] = {  # sim://?fast=1 : moves and homing in milliseconds (tests)
     110: 120000.0, 111: 120000.0, 112: 240000.0,
     120: 100000.0, 121: 100000.0, 122: 200000.0,

@@ -36,6 +36,10 @@ class MotionMixin:
     def _switch_present(self, i: int) -> bool:
         return AXES[i] not in self.faults.switch_missing and AXES[i] not in self.faults.stalled
 
+    def _pins(self) -> tuple[bool, ...]:
+        """The limit input per axis: both switches of an axis share one pin, as on Grbl."""
+        return tuple(bool(self._switch(i)) for i in range(3))
+
     def _switch(self, i: int) -> int:
         """+1 at the max switch, -1 at the min switch, 0 when neither is pressed."""
         if AXES[i] in self.faults.switch_missing:
@@ -87,8 +91,11 @@ class MotionMixin:
         step = min(self._speed * dt, remaining)
         if self.settings[21]:  # the limit pin fires at the switch, within a step, not a tick later
             step = min(step, self._distance_to_switch(unit))
+        pins = self._pins()
         self._move_axes([u * step for u in unit])
-        if self.settings[21] and any(self._switch(i) for i in range(3)):
+        # hard limits are a pin-change interrupt: a switch closing fires, and so does one opening
+        # (moving off a switch with $21=1 raises ALARM:1 again)
+        if self.settings[21] and self._pins() != pins:
             self.limit_trips += 1
             self._alarm(1)
             return
@@ -100,8 +107,8 @@ class MotionMixin:
         """How far along `unit` the motors can move before a limit switch closes (inf: none ahead)."""
         best = math.inf
         for i, u in enumerate(unit):
-            if not u or not self._switch_present(i):
-                continue
+            if not u or not self._switch_present(i) or self._switch(i):
+                continue  # a pin already engaged closes no further: it can only open
             switch = self._max_switch[i] if u > 0 else self._min_switch[i]
             gap = (switch - self._motor[i]) / u
             if gap >= 0:
@@ -111,6 +118,10 @@ class MotionMixin:
     def _finish_block(self) -> None:
         self._block = None
         self._speed = 0.0
+        if self._cancel:  # a jog cancel that the jog's own end overtook is complete now
+            self._planner.clear()
+            self._hold = self._cancel = False
+            self.state, self.substate = "Idle", None
         if not self._planner and self.state in ("Run", "Jog"):
             self.state = "Idle"
 
@@ -139,11 +150,13 @@ class MotionMixin:
                 self._emit("ok")
                 self._reset()
             else:
+                # the status request that waited is answered before the `ok`, still in `Home`
+                # (mc_homing_cycle runs the real-time checks before $H returns)
+                if self._status_pending:
+                    self._status_pending = False
+                    self._emit(self._status_line())
                 self.state = "Idle"
                 self._emit("ok")
-            if self._status_pending:
-                self._status_pending = False
-                self._emit(self._status_line())
 
     def _homing_cycle(self, cycles: list[list[int]]) -> Any:
         """A generator fed dt each tick; returns 0 on success or an alarm code."""
@@ -163,6 +176,11 @@ class MotionMixin:
                     dt = yield
                     step = rate / 60.0 * dt
                     for i in list(active):
+                        if toward and self._switch(i):
+                            # the pin is shared by both switches: an engaged one (even the far
+                            # one) ends the search at once, and the pull-off cannot clear it
+                            active.discard(i)
+                            continue
                         sign = direction[i] if toward else -direction[i]
                         if toward:
                             # stop on the switch, as the real cycle does within one step
@@ -175,7 +193,7 @@ class MotionMixin:
                         delta[i] = sign * d
                         self._move_axes(delta)
                         moved[i] += d
-                        pressed = self._switch(i) == direction[i]
+                        pressed = bool(self._switch(i))
                         if toward and pressed:
                             active.discard(i)
                         elif toward and moved[i] >= distance:

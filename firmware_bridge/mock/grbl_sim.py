@@ -19,10 +19,15 @@ Physical model (per axis, in machine mm = degrees / zoom units):
 `physical_pose()` gives the output in mount coordinates (pan deg, tilt deg, zoom units) using the
 same origin convention as the client (`grbl.protocol.default_origins`), for the virtual camera.
 
-Alarm behaviour follows Grbl 1.1: boots into Alarm when homing is enabled; ALARM:1 (hard limit) and
-ALARM:2 (soft limit) print `[MSG:Reset to continue]`, ignore resets sent before that message and
-answer no status until reset; a reset during motion raises ALARM:3 (6 while homing); a line that
-raised ALARM:2 gets its `ok` only at the reset; no status reports while homing runs.
+Alarm behaviour follows Grbl 1.1h as seen on the real firmware (the delays are data in
+`grbl_model`): boots into Alarm when homing is enabled, or with `[MSG:Check Limits]` when a limit pin
+is engaged and hard limits are on; ALARM:1 (hard limit) and ALARM:2 (soft limit) print
+`[MSG:Reset to continue]` a moment later, ignore resets sent before that message and answer no
+status until reset; a reset during motion raises ALARM:3 and the banner follows a moment later (6
+while homing); a line that raised ALARM:2 gets its `ok` only at the reset; a status request while
+homing is answered `<Home|...>` when the cycle ends, before the `ok`. Both switches of an axis share
+one pin: hard limits fire when it closes or opens, and homing from either switch fails (ALARM:8).
+A feed hold on an idle machine holds (`Hold:0`); no line is read in a hold until `~` or a reset.
 """
 
 from __future__ import annotations
@@ -31,14 +36,13 @@ import contextlib
 import math
 import os
 import random
-import re
 import select
 import termios
 import threading
 import time
 import tty
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +50,7 @@ from firmware_bridge.errors import MountConfigError
 from firmware_bridge.grbl.protocol import (
     CRITICAL_ALARMS,
     DEFAULT_SETTINGS,
+    MSG_CHECK_LIMITS,
     MSG_RESET_TO_CONTINUE,
     MSG_UNLOCK,
     RX_BUFFER_SIZE,
@@ -56,8 +61,12 @@ from firmware_bridge.mock.grbl_gcode import GcodeMixin
 from firmware_bridge.mock.grbl_model import (
     AXES,
     BANNER,
+    BANNER_DELAY_S,
+    FAST_EVENT_SCALE,
     FAST_SETTINGS,
     PLANNER_BLOCKS,
+    REALTIME_BYTES,
+    RESET_TO_CONTINUE_DELAY_S,
     VERSION,
     Faults,
     _Block,
@@ -65,7 +74,7 @@ from firmware_bridge.mock.grbl_model import (
 )
 from firmware_bridge.mock.grbl_motion import MotionMixin
 
-__all__ = ["AXES", "BANNER", "FAST_SETTINGS", "VERSION", "Faults", "GrblSimulator", "simulator_from_query"]
+__all__ = ["AXES", "BANNER", "FAST_SETTINGS", "VERSION", "Faults", "GrblSimulator"]
 
 
 class GrblSimulator(GcodeMixin, MotionMixin):
@@ -77,7 +86,8 @@ class GrblSimulator(GcodeMixin, MotionMixin):
     backlash: axis name -> mm (deg or units). start: axis name -> motor position at power-up
     (machine mm; default the middle of travel). switch_travel: axis name -> distance between its
     two limit switches (mm; default $13x): the physical travel, which calibration's switch probe
-    measures. link: also create this symlink to the pty.
+    measures. link: also create this symlink to the pty. event_scale: factor on the firmware's alarm
+    delays (`RESET_TO_CONTINUE_DELAY_S`, `BANNER_DELAY_S`; default 1, or FAST_EVENT_SCALE when fast).
     """
 
     def __init__(
@@ -96,6 +106,7 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         link: str | os.PathLike[str] | None = None,
         tick_s: float = 0.002,
         seed: int = 0,
+        event_scale: float | None = None,
     ) -> None:
         s = dict(DEFAULT_SETTINGS)
         if fast:
@@ -119,6 +130,8 @@ class GrblSimulator(GcodeMixin, MotionMixin):
             s[number] = float(value)
         self.settings = s
         self.faults = Faults()
+        # the real firmware's alarm delays (grbl_model) are multiplied by this
+        self.event_scale = (FAST_EVENT_SCALE if fast else 1.0) if event_scale is None else float(event_scale)
         self._rng = random.Random(seed)
         self._tick_s = tick_s
         travel = [s[130], s[131], s[132]]
@@ -160,6 +173,8 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         self.state = "Alarm" if self.settings[22] else "Idle"
         self.substate: int | None = None
         self._critical = False
+        self._critical_msg_at: float | None = None  # when "[MSG:Reset to continue]" is due
+        self._boot_at: float | None = None  # when the banner of a delayed restart is due
         self._deferred_ok = 0
         self._rx = bytearray()
         self._planner: deque[_Block] = deque()
@@ -170,6 +185,7 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         self._homing: Any = None  # the homing generator while a cycle runs
         self._homing_ok_pending = False
         self._status_pending = False
+        self._rt: set[str] = set()  # real-time requests read in this pass
         self._out: deque[tuple[float, bytes]] = deque()
         self._distance_relative = False
         self._motion_mode = "G0"
@@ -179,8 +195,15 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         # per axis (min, max) machine mm the firmware position reached outside homing cycles
         self.extremes: list[tuple[float, float]] = [(math.inf, -math.inf)] * 3
         self.lines_received: list[str] = []  # every line executed, for tests
+        self._boot_messages()
+
+    def _boot_messages(self) -> None:
+        """The banner and what follows it at power-up and after every reset (`protocol_main_loop`)."""
         self._emit("")
         self._emit(BANNER)
+        if self.settings[21] and any(self._switch(i) for i in range(3)):
+            self.state = "Alarm"  # a limit pin engaged at start-up locks, with hard limits on
+            self._emit(MSG_CHECK_LIMITS)
         if self.state == "Alarm":
             self._emit(MSG_UNLOCK)
 
@@ -280,6 +303,7 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         last = time.monotonic()
         while self._running:
             busy = self._block is not None or self._homing is not None or self._out or self._rx
+            busy = busy or self._critical_msg_at is not None or self._boot_at is not None
             try:
                 ready, _, _ = select.select([self._master], [], [], self._tick_s if busy else 0.02)
                 data = os.read(self._master, 1024) if ready else b""
@@ -289,16 +313,30 @@ class GrblSimulator(GcodeMixin, MotionMixin):
             dt = min(now - last, 0.05)
             last = now
             with self._lock:
-                for b in data:
-                    self._receive(b)
-                if self._homing is not None:
-                    self._step_homing(dt)
-                else:
-                    self._step_motion(dt)
-                self._execute_lines()
+                self._pass(data, dt, now)
                 if not self._flush(now):
                     break
         self._running = False
+
+    def _pass(self, data: bytes, dt: float, now: float) -> None:
+        """One pass of the firmware loop: the bytes read, real-time requests, `dt` s of motion, lines."""
+        for b in data:
+            self._receive(b)
+        self._realtime()
+        self._due_messages(now)
+        if self._homing is not None:
+            self._step_homing(dt)
+        else:
+            self._step_motion(dt)
+        self._execute_lines()
+
+    def step(self, data: bytes = b"", dt: float = 0.002) -> None:
+        """Run one pass of the firmware by hand, as if `data` had just been read and `dt` s had
+        passed: deterministic timing for tests. Only on a simulator that is not started."""
+        if self._running:
+            raise MountConfigError("step() drives a simulator by hand: do not start() it as well")
+        with self._lock:
+            self._pass(data, dt, time.monotonic())
 
     def _flush(self, now: float) -> bool:
         """Write replies that are due. False when the pty is gone."""
@@ -333,29 +371,18 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         if self.faults.drop_input_bytes > 0:
             self.faults.drop_input_bytes -= 1
             return
+        if self._boot_at is not None:
+            return  # restarting: the start-up clears the receive buffer and real-time requests
+        if b == 0x18 and self._critical_msg_at is not None:
+            return  # a reset before "[MSG:Reset to continue]" is ignored, as on Grbl
         if b == 0x18:
+            self._rt.clear()  # a reset aborts everything, pending real-time requests included
             self._reset()
             return
         if self._critical:
             return  # the critical lock ignores everything but reset, status requests included
-        if b == ord("?"):
-            if self._homing is not None:
-                self._status_pending = True  # answered once homing ends
-            else:
-                self._emit(self._status_line())
-        elif b == ord("!"):
-            if self.state == "Jog":
-                self._jog_cancel()
-            elif self.state == "Run":
-                self._hold = True
-                self.state, self.substate = "Hold", 1
-        elif b == ord("~"):
-            if self.state == "Hold" and self.substate == 0:
-                self._hold = False
-                self.state, self.substate = ("Run", None) if self._block or self._planner else ("Idle", None)
-        elif b == 0x85:
-            if self.state == "Jog":
-                self._jog_cancel()
+        if b in REALTIME_BYTES:
+            self._rt.add(REALTIME_BYTES[b])  # acted on once the bytes of this pass are read
         elif b >= 0x80:
             pass  # overrides and other extended real-time commands: accepted, not simulated
         elif len(self._rx) < RX_BUFFER_SIZE - 1:
@@ -363,13 +390,55 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         else:
             self.rx_overflows += 1  # a real Grbl loses the byte, too
 
+    def _realtime(self) -> None:
+        """Act on the real-time requests of one pass in Grbl's order (`protocol_exec_rt_system`):
+        the status report first, then the holds, then cycle start; a report therefore shows the
+        state from before a `!` that came in the same pass."""
+        rt, self._rt = self._rt, set()
+        if not rt or self._critical:
+            return
+        if "status" in rt:
+            if self._homing is not None:
+                self._status_pending = True  # answered when the cycle ends (still `Home`)
+            else:
+                self._emit(self._status_line())
+        if self._homing is not None:
+            return  # the homing cycle only watches for a reset
+        if "hold" in rt:
+            if self.state == "Jog":
+                self._jog_cancel()
+            elif self.state == "Run":
+                self._hold = True
+                self.state, self.substate = "Hold", 1
+            elif self.state == "Idle":  # nothing to stop: the hold is complete at once
+                self._hold = True
+                self.state, self.substate = "Hold", 0
+        if "jog_cancel" in rt and self.state == "Jog":
+            self._jog_cancel()
+        if "cycle_start" in rt and "hold" not in rt and self.state == "Hold" and self.substate == 0:
+            self._hold = False
+            self.state, self.substate = ("Run", None) if self._block or self._planner else ("Idle", None)
+
+    def _due_messages(self, now: float) -> None:
+        """Emit the alarm messages the real firmware prints a moment after the alarm."""
+        if self._critical_msg_at is not None and now >= self._critical_msg_at:
+            self._critical_msg_at = None
+            self._emit(MSG_RESET_TO_CONTINUE)
+        if self._boot_at is not None and now >= self._boot_at:
+            self._boot_at = None
+            self._rx.clear()
+            self._boot_messages()
+
     def _reset(self) -> None:
+        aborted = None
         if self._homing is not None:
             self._homing = None
-            self._emit_alarm(6)
+            aborted = 6
         elif self.state in ("Run", "Jog") or (self.state == "Hold" and self.substate == 1):
-            self._emit_alarm(3)
-        self._critical = False
+            aborted = 3
+        if aborted is not None:
+            self._emit_alarm(aborted)
+        self._critical, self._critical_msg_at = False, None
         self._block, self._speed, self._hold, self._cancel = None, 0.0, False, False
         self._planner.clear()
         self._rx.clear()
@@ -383,10 +452,11 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         self.substate = None
         self._distance_relative, self._motion_mode, self._feed = False, "G0", None
         self._reports = 0
-        self._emit("")
-        self._emit(BANNER)
-        if self.state == "Alarm":
-            self._emit(MSG_UNLOCK)
+        delay = BANNER_DELAY_S.get(aborted or 0, 0.0) * self.event_scale
+        if delay > 0:
+            self._boot_at = time.monotonic() + delay
+        else:
+            self._boot_messages()
 
     def _emit_alarm(self, code: int) -> None:
         self.state, self.substate = "Alarm", None
@@ -399,7 +469,8 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         self._homing = None
         self._emit_alarm(code)
         if code in CRITICAL_ALARMS:
-            self._emit(MSG_RESET_TO_CONTINUE)
+            delay = RESET_TO_CONTINUE_DELAY_S.get(code, 0.0) * self.event_scale
+            self._critical_msg_at = time.monotonic() + delay
             self._critical = True
             self._rx.clear()
             self._drain_input()  # a reset sent before the message is ignored, as on Grbl
@@ -431,54 +502,3 @@ class GrblSimulator(GcodeMixin, MotionMixin):
             fields.append("Ov:100,100,100")
         self._reports += 1
         return "<" + "|".join(fields) + ">"
-
-
-SIM_OPTIONS = {
-    "rate": "rate_mm_min",
-    "accel": "accel_mm_s2",
-    "seek": "seek_mm_min",
-    "feed": "feed_mm_min",
-    "pulloff": "pulloff_mm",
-}
-
-
-def simulator_from_query(query: Mapping[str, Iterable[str]] | Mapping[str, str]) -> GrblSimulator:
-    """Build a simulator from `sim://?...` options: fast=1, rate, accel, seek, feed, pulloff,
-    backlash (all axes) or backlash_pan/_tilt/_zoom, switch_travel_pan/_tilt/_zoom (distance
-    between an axis's switches, default $13x), delay (reply delay s), homing=0|1 ($22),
-    and `sN=value` for any Grbl setting $N."""
-    kwargs: dict[str, Any] = {}
-    settings: dict[int, float] = {}
-    backlash: dict[str, float] = {}
-    switch_travel: dict[str, float] = {}
-    delay = 0.0
-    for key, raw in query.items():
-        value = raw if isinstance(raw, str) else list(raw)[-1]
-        try:
-            number = float(value)
-        except ValueError:
-            raise MountConfigError(f"sim:// option {key}={value!r} must be a number") from None
-        if key == "fast":
-            kwargs["fast"] = bool(number)
-        elif key in SIM_OPTIONS:
-            kwargs[SIM_OPTIONS[key]] = number
-        elif key == "backlash":
-            backlash.update(dict.fromkeys(AXES, number))
-        elif key.startswith("backlash_") and key[len("backlash_") :] in AXES:
-            backlash[key[len("backlash_") :]] = number
-        elif key.startswith("switch_travel_") and key[len("switch_travel_") :] in AXES:
-            switch_travel[key[len("switch_travel_") :]] = number
-        elif key == "delay":
-            delay = number
-        elif key == "homing":
-            settings[22] = number
-        elif re.fullmatch(r"s\d+", key):
-            settings[int(key[1:])] = number
-        else:
-            raise MountConfigError(
-                f"unknown sim:// option {key!r}: use fast, rate, accel, seek, feed, pulloff, backlash, "
-                f"backlash_<axis>, switch_travel_<axis>, delay, homing or s<N> (a Grbl setting)"
-            )
-    sim = GrblSimulator(settings=settings, backlash=backlash, switch_travel=switch_travel, **kwargs)
-    sim.faults.reply_delay_s = delay
-    return sim

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Sequence
@@ -14,8 +15,10 @@ from firmware_bridge.errors import (
     FirmwareError,
     MountConfigError,
     MountTimeout,
+    PortBusy,
 )
 from firmware_bridge.modbus.profile import DriveProfile, Reg, to_int32
+from firmware_bridge.ports import busy_message, permission_hint, port_holders
 
 # ---- register access ------------------------------------------------------------------------------
 MODBUS_EXCEPTIONS = {
@@ -98,6 +101,11 @@ class DriveBus:
     def connect(self) -> None:
         """Open the link; ConnectionLost (naming the port and the fix) when it cannot be opened."""
         if not self._client.connect():
+            if self.transport == "rtu" and port_holders(self.url):  # pymodbus opens RTU ports exclusively
+                raise PortBusy(f"cannot open Modbus link: {busy_message(self.url)}", port=self.url)
+            readable = os.access(self.url, os.R_OK | os.W_OK)
+            if self.transport == "rtu" and os.path.exists(self.url) and not readable:
+                raise ConnectionLost(f"cannot open Modbus link: {permission_hint(self.url)}", port=self.url)
             hint = (
                 "is the drive/gateway up and the port right?"
                 if self.transport == "tcp"

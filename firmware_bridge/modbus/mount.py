@@ -6,6 +6,7 @@ import time
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+from firmware_bridge.deadlines import describe_timeout
 from firmware_bridge.errors import (
     ConnectionLost,
     FirmwareAlarm,
@@ -18,11 +19,12 @@ from firmware_bridge.errors import (
 )
 from firmware_bridge.modbus.bus import DriveBus
 from firmware_bridge.modbus.profile import PR0_BLOCK, AxisDrive, Cmd, Reg, StatusBit, from_int32, to_int32
+from firmware_bridge.modbus.timing import ModbusTiming
 from firmware_bridge.mount import AXES, Mount, MountState, MountStatus, Pose, SoftLimits
 
 
 # ---- the mount ------------------------------------------------------------------------------------
-class ModbusMount(Mount):
+class ModbusMount(ModbusTiming, Mount):
     """A pan-tilt-zoom mount whose axes are Modbus stepper drives in PR mode.
 
     Homed means: this drive completed a homing cycle since it powered up (its HOMING_DONE bit) and
@@ -250,7 +252,7 @@ class ModbusMount(Mount):
             if waiting and time.monotonic() > deadline:
                 raise MountTimeout(
                     f"homing {', '.join(sorted(waiting))} on {self.bus.describe} did not finish "
-                    f"within {timeout:g} s; "
+                    f"within {describe_timeout(timeout)}; "
                     "motion stopped: check the home switch, or pass a longer timeout",
                     port=self.port,
                 )
@@ -333,7 +335,7 @@ class ModbusMount(Mount):
             if time.monotonic() > deadline:
                 self._stop_quietly()
                 raise MountTimeout(
-                    f"mount on {self.bus.describe} not idle after {timeout:g} s "
+                    f"mount on {self.bus.describe} not idle after {describe_timeout(timeout)} "
                     f"({', '.join(busy)} still moving); "
                     "motion stopped: check for a stalled axis, or pass a longer timeout",
                     port=self.port,

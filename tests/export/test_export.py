@@ -184,7 +184,7 @@ def test_build_cli_refuses_existing_output_unless_forced(tiny_checkpoint, tmp_pa
             "--image-size", "112x112"]
     first = runner.invoke(export_cli, args)
     assert first.exit_code == 0, first.output
-    assert "bundle ready" in first.output and "[3/4] exported decoder.onnx" in first.output
+    assert "bundle ready" in first.output and "[2/5] decoder.onnx (fp32): " in first.output
     assert fmt.Bundle.load(out).preprocess.grid_thw == (1, 8, 8)
     again = runner.invoke(export_cli, args)
     assert again.exit_code == 1 and "already exists" in again.output and "--force" in again.output

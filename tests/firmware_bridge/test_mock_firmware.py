@@ -5,55 +5,10 @@ from __future__ import annotations
 import time
 
 import pytest
-import serial
+from grbl_terminal import Terminal
 
 from firmware_bridge.mock import BANNER, GrblSimulator, simulator_from_query
 from firmware_bridge.mount import MountConfigError
-
-
-class Terminal:
-    """A raw pyserial client: send bytes, collect reply lines until a predicate holds."""
-
-    def __init__(self, path: str) -> None:
-        self.port = serial.Serial(path, 115200, timeout=0.02)
-        self.lines: list[str] = []
-        self._buf = b""
-
-    def send(self, data: bytes) -> None:
-        self.port.write(data)
-
-    def read_until(self, predicate, timeout: float = 2.0) -> list[str]:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            self._buf += self.port.read(4096)
-            *done, self._buf = self._buf.split(b"\n")
-            self.lines += [d.strip(b"\r").decode() for d in done if d.strip(b"\r")]
-            if predicate(self.lines):
-                out, self.lines = self.lines, []
-                return out
-        raise AssertionError(f"timed out; got {self.lines!r}")
-
-    def ask(self, data: bytes, until: str = "ok", timeout: float = 2.0) -> list[str]:
-        self.send(data)
-        return self.read_until(lambda lines: any(line.startswith(until) for line in lines), timeout)
-
-    def quiet_for(self, seconds: float) -> list[str]:
-        time.sleep(seconds)
-        self._buf += self.port.read(4096)
-        return self.lines + ([self._buf.decode()] if self._buf else [])
-
-
-@pytest.fixture
-def sim():
-    with GrblSimulator(fast=True) as s:
-        yield s
-
-
-@pytest.fixture
-def term(sim):
-    t = Terminal(sim.path)
-    yield t
-    t.port.close()
 
 
 def home(term):
@@ -136,8 +91,9 @@ def test_no_status_while_homing_then_one_report(term):
         time.sleep(0.05)
         t.send(b"??")
         assert not any(line.startswith("<") for line in t.quiet_for(0.1))
-        lines = t.read_until(lambda ls: any(line.startswith("<") for line in ls), timeout=5)
-        assert lines[-2] == "ok" and lines[-1].startswith("<Idle|")
+        lines = t.read_until(lambda ls: "ok" in ls, timeout=5)
+        assert lines[-2].startswith("<Home|MPos:-1.000,-1.000,-999.000|") and lines[-1] == "ok"
+        assert [line for line in lines if line.startswith("<")] == [lines[-2]]  # one report for `??`
         t.port.close()
 
 

@@ -23,7 +23,7 @@ from firmware_bridge.errors import (
 )
 from firmware_bridge.mock import FOLLOWING_ALARM, HOMING_ALARM, LIMIT_ALARM, DriveSimulator
 from firmware_bridge.modbus.profile import Reg, load_profile
-from firmware_bridge.mount import AXES, MountState, SoftLimits
+from firmware_bridge.mount import AXES, MountState, Pose, SoftLimits
 
 # Fast but realistic: moves take tens of milliseconds, homing well under a second.
 FAST = {
@@ -115,7 +115,7 @@ def test_moves_refused_until_homed_and_nothing_is_sent(mount):
 @pytest.mark.parametrize("transport", ["tcp", "rtu"])
 def test_homing_finds_the_switches_and_zeroes_the_counters(transport):
     with open_sim(transport) as m:
-        pose = m.home()
+        pose = m.home(to_home_pose=False)
         assert m.homed == dict.fromkeys(AXES, True)
         for axis in AXES:
             drive = m.axes[axis]
@@ -125,13 +125,22 @@ def test_homing_finds_the_switches_and_zeroes_the_counters(transport):
         assert m.status().state is MountState.IDLE
 
 
+def test_homing_ends_at_the_home_pose_inside_the_soft_limits():
+    """The drives home to -174/-49 deg, outside the default limits; home() then moves inside them."""
+    with open_sim() as m:
+        assert m.home().as_tuple() == pytest.approx((0.0, 0.0, 0.0), abs=0.02)
+        m.home_pose = Pose(-175.0, 10.0, 0.0)
+        assert m.home(["pan"]).pan_deg == pytest.approx(-170.0, abs=0.02)
+        assert m.move_by(pan=1.0).pose.pan_deg == pytest.approx(-169.0, abs=0.02)
+
+
 def test_re_homing_a_drive_slow_to_start_waits_for_the_new_cycle():
     with open_sim(axes=SLOW_PAN) as m:
         m.home()
         m.move_to(pan=-100.0)
         for axis in AXES:  # each still shows the old HOMING_DONE for 50 ms after the trigger
             m.simulator.axis(axis).trigger_lag_s = 0.05
-        pose = m.home()
+        pose = m.home(to_home_pose=False)
         assert pose.pan_deg == pytest.approx(-174.0, abs=0.01)
         assert m.simulator.physical_pose()[0] == pytest.approx(-174.0, abs=0.01)
 
@@ -205,7 +214,7 @@ def test_moves_reach_the_target_and_the_position_tracks_them(transport):
 
 def test_position_moves_while_a_move_runs():
     with open_sim(axes=SLOW_PAN) as m:
-        m.home()  # pan at -174 deg
+        m.home(to_home_pose=False)  # pan at -174 deg (the cycle's end)
         m.move_to(pan=-74.0, wait=False)
         seen = []
         for _ in range(200):
@@ -301,7 +310,7 @@ def test_custom_soft_limits_apply():
 @pytest.mark.parametrize("transport", ["tcp", "rtu"])
 def test_drive_alarm_mid_move_is_reported_position_reread_axis_unhomed(transport):
     with open_sim(transport, axes=SLOW_PAN) as m:
-        m.home()  # pan at -174 deg
+        m.home(to_home_pose=False)  # pan at -174 deg (the cycle's end)
         m.simulator.inject_alarm("pan", FOLLOWING_ALARM, after_s=0.15, on_next_move=True)
         with pytest.raises(FirmwareAlarm, match=r"pan \(slave 1\) 0x0180 position following error") as info:
             m.move_to(pan=-74.0, tilt=10.0)
@@ -382,7 +391,7 @@ def test_timeout_is_a_clear_error_and_status_has_no_stale_pose():
         assert st.state is MountState.UNKNOWN and st.pose is None and "no reply" in st.detail
         m.simulator.response_delay_s = 0.0
         time.sleep(0.5)  # let the late replies drain
-        assert m.position().pan_deg == pytest.approx(-174.0, abs=0.01)
+        assert m.position().pan_deg == pytest.approx(0.0, abs=0.01)  # home() ended at the home pose
 
 
 @pytest.mark.parametrize("transport", ["tcp", "rtu"])
@@ -425,7 +434,7 @@ def test_bad_command_value_is_a_firmware_error_naming_register_and_slave(homed):
 @pytest.mark.parametrize("transport", ["tcp", "rtu"])
 def test_disconnect_mid_move_is_connection_lost_and_nothing_stale(transport):
     with open_sim(transport, axes=SLOW_PAN) as m:
-        m.home()  # pan at -174 deg
+        m.home(to_home_pose=False)  # pan at -174 deg (the cycle's end)
         m.move_to(pan=-74.0, wait=False)
         time.sleep(0.05)
         m.simulator.disconnect()

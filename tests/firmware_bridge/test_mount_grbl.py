@@ -101,11 +101,20 @@ def test_soft_limits_must_fit_the_firmware_travel(mount):
 
 
 def test_homing_success_marks_axes_and_sets_the_machine_origin(mount):
-    pose = mount.home(timeout=5)
+    pose = mount.home(timeout=5, to_home_pose=False)
     # pan/tilt home to their max end, zoom to its low end, each 1 unit ($27) off the switch
     assert pose == Pose(179.0, 89.0, 0.0)
     assert mount.homed == {"pan": True, "tilt": True, "zoom": True}
     assert mount.status().state is MountState.IDLE
+
+
+def test_homing_ends_at_the_home_pose_inside_the_soft_limits(mount):
+    """The cycle ends at the switches (pan 179, tilt 89), outside the default limits [-170, 170] and
+    [-45, 45]; home() then moves to home_pose, each axis clamped into its limits."""
+    assert mount.home(timeout=5) == Pose(0.0, 0.0, 0.0)
+    mount.home_pose = Pose(175.0, -20.0, 5.0)
+    assert mount.home(timeout=5) == Pose(170.0, -20.0, 5.0)
+    assert mount.move_by(pan=-1, timeout=5).pose.pan_deg == 169.0
 
 
 def test_homing_failure_reports_the_alarm_and_leaves_axes_unhomed(mount):
@@ -124,7 +133,7 @@ def test_stalled_axis_fails_homing_then_homes_once_it_turns_again(mount):
     with pytest.raises(HomingError, match="ALARM:9"):
         mount.home(timeout=5)
     mount.simulator.faults.stalled = set()
-    assert mount.home(timeout=5) == Pose(179.0, 89.0, 0.0)
+    assert mount.home(timeout=5) == Pose(0.0, 0.0, 0.0)
 
 
 def test_stall_mid_move_is_invisible_to_open_loop_firmware_but_not_to_the_optics(homed):
@@ -198,7 +207,7 @@ def test_hard_limit_alarm_mid_move_is_reported_reset_reread_and_unhomed(slow):
     assert status.pose.pan_deg == pytest.approx(slow.simulator.firmware_pose()[0], abs=1e-3)
     with pytest.raises(NotHomedError):
         slow.move_by(pan=1)
-    slow.home(timeout=5)
+    slow.home(timeout=5, to_home_pose=False)  # at this test's slow rates the home pose is 6 s away
     assert slow.move_to(pan=170, timeout=5).pose.pan_deg == 170.0
 
 
@@ -260,7 +269,7 @@ def test_silent_firmware_times_out_with_the_port_named(homed):
     assert time.monotonic() - t0 < 2.0
     assert homed.status().state is MountState.UNKNOWN
     homed.simulator.faults.mute = False
-    assert homed.position() == Pose(179.0, 89.0, 0.0)
+    assert homed.position() == Pose(0.0, 0.0, 0.0)
 
 
 def test_disconnect_mid_move_is_clear_and_never_reports_a_stale_position(slow):
@@ -281,7 +290,7 @@ def test_disconnect_mid_move_is_clear_and_never_reports_a_stale_position(slow):
 
 def test_backlash_shows_in_the_physical_pose_only():
     with open_mount("sim://?fast=1&backlash_pan=0.5", **FAST) as m:
-        m.home(timeout=5)
+        m.home(timeout=5, to_home_pose=False)
         m.move_to(pan=10, timeout=5)  # came down from 179: the gear lags on the low side... of nothing
         assert m.simulator.physical_pose()[0] == pytest.approx(10.0)
         m.move_to(pan=20, timeout=5)  # reversal: the output trails the motor by the backlash
@@ -319,7 +328,7 @@ def test_firmware_restart_unhomes_and_the_position_is_the_new_count(homed):
     assert status.pose == Pose(180.0, 90.0, 999.0)  # Grbl boots at machine 0: not the real pose
     with pytest.raises(NotHomedError):
         homed.move_by(pan=1)
-    assert homed.home(timeout=5) == Pose(179.0, 89.0, 0.0)
+    assert homed.home(timeout=5) == Pose(0.0, 0.0, 0.0)
 
 
 def test_status_and_stop_during_homing_answer_at_once():
@@ -366,7 +375,7 @@ def test_firmware_soft_limit_alarm_is_recovered_although_its_ok_comes_after_the_
     assert err.value.code == 2
     status = homed.status()
     assert status.state is MountState.ALARM and not any(status.homed.values())
-    assert status.pose == Pose(179.0, 89.0, 0.0)  # Grbl keeps the position on a soft-limit alarm
+    assert status.pose == Pose(0.0, 0.0, 0.0)  # Grbl keeps the position on a soft-limit alarm
     homed.simulator.settings[130] = 360.0
     homed.home(timeout=5)
     assert homed.move_to(pan=-99, timeout=5).pose.pan_deg == -99.0  # in step again: no stray ok

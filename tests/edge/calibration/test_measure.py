@@ -11,10 +11,13 @@ import pytest
 from edge.calibration.measure import (
     FeaturelessScene,
     MeasurementError,
+    WeakMatch,
     fit_monotone_table,
+    fit_similarity,
     fixed_point_px,
     image_difference,
     image_shift_px,
+    require_measurable,
     require_texture,
     robust_line_fit,
     similarity_between,
@@ -135,3 +138,31 @@ def test_image_difference_is_zero_for_the_same_frame_and_rejects_size_mismatch()
     assert image_difference(a, view(4.0, 0.0)) > 0.02
     with pytest.raises(MeasurementError, match="differ in size"):
         image_difference(a, a[:100])
+
+
+def test_measurable_scene_check_counts_spread_features_not_texture_share() -> None:
+    rng = np.random.default_rng(1)
+    blank = np.full((480, 640), 150, np.uint8)
+    noisy_wall = np.clip(150 + rng.normal(0, 2.0, (480, 640)), 0, 255).astype(np.uint8)
+    for wall in (blank, noisy_wall):
+        with pytest.raises(FeaturelessScene, match=r"featureless \(0 features in 0 of 9 regions"):
+            require_measurable(wall)
+    # one textured patch in a corner is not enough spread; texture everywhere passes
+    patch = blank.copy()
+    patch[:120, :160] = view()[:120, :160]
+    with pytest.raises(FeaturelessScene, match=r"in 1 of 9 regions"):
+        require_measurable(patch)
+    report = require_measurable(view())
+    assert report.n_features >= 40 and report.regions == 9
+
+
+def test_fit_similarity_recovers_scale_and_fixed_point_and_refuses_too_few_points() -> None:
+    rng = np.random.default_rng(2)
+    src = rng.uniform(0, 600, (30, 2))
+    centre, scale = np.array([310.0, 250.0]), 1.7
+    dst = centre + scale * (src - centre)
+    sim = fit_similarity(src, dst, min_inliers=8)
+    assert sim.scale == pytest.approx(scale, rel=1e-6)
+    assert sim.fixed_point_px == pytest.approx(tuple(centre), abs=1e-3)
+    with pytest.raises(WeakMatch, match="only 5 matched points"):
+        fit_similarity(src[:5], dst[:5], min_inliers=8)

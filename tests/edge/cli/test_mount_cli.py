@@ -23,9 +23,9 @@ def test_move_and_jog_home_first_and_print_the_pose():
     result = run("move", "--port", SIM, "--home", "--pan", "10", "--tilt", "-5", "--zoom", "200")
     assert result.exit_code == 0, result.output
     assert result.output.strip() == "at pan 10.000 deg, tilt -5.000 deg, zoom 200.000 units"
-    result = run("jog", "--port", SIM, "--home", "--pan=-9", "--zoom", "5")
+    result = run("jog", "--port", SIM, "--home", "--pan", "1", "--zoom", "5")  # homing ends inside the limits
     assert result.exit_code == 0, result.output
-    assert "at pan 170.000 deg, tilt 89.000 deg, zoom 5.000 units" in result.output
+    assert "at pan 1.000 deg, tilt 0.000 deg, zoom 5.000 units" in result.output
 
 
 def test_errors_are_one_line_with_the_fix_and_exit_nonzero():
@@ -67,7 +67,7 @@ def test_status_json_and_home():
     assert data["homed"] == {"pan": False, "tilt": False, "zoom": False}
     assert data["limits"]["tilt"] == {"min": -45.0, "max": 45.0}
     result = run("home", "--port", SIM)
-    assert result.output.strip() == "homed: pan 179.000 deg, tilt 89.000 deg, zoom 0.000 units"
+    assert result.output.strip() == "homed: pan 0.000 deg, tilt 0.000 deg, zoom 0.000 units"
 
 
 def test_find_port_lists_without_prompting():
@@ -93,11 +93,11 @@ def test_mock_command_serves_a_pty_that_the_client_opens_by_path(tmp_path):
         with open_mount(str(link), status_timeout_s=0.05) as mount:
             assert mount.firmware == "Grbl 1.1h"
             mount.home(timeout=5)
-            assert mount.move_by(pan=-10, timeout=5).pose.pan_deg == 169.0
+            assert mount.move_by(pan=-10, timeout=5).pose.pan_deg == -10.0
         with open_mount(path, status_timeout_s=0.05) as mount:  # the mock keeps running between clients
             status = mount.status()
-            assert status.state is MountState.IDLE and status.pose.pan_deg == 169.0
-            assert not status.all_homed  # a new connection trusts no earlier homing
+            assert status.state is MountState.IDLE and status.pose.pan_deg == -10.0
+            assert status.all_homed  # Grbl ($22=1) leaves its alarm lock only by homing: trust it
     finally:
         proc.terminate()
         proc.wait(timeout=5)

@@ -68,6 +68,7 @@ class ScriptedRuntime:
     def __init__(self, action: Action | None = None):
         self.action = action or Action(5.0, -2.0, 30.0)
         self.gate: threading.Event | None = None
+        self.delay_s = 0.0  # how long each decision takes (a slow model)
         self.entered = threading.Semaphore(0)
         self.calls: list[tuple[str, object]] = []
 
@@ -76,6 +77,7 @@ class ScriptedRuntime:
         if instruction == "too long for the model":
             raise ValueError("instruction is 900 tokens; the limit is 512")
         self.entered.release()
+        time.sleep(self.delay_s)
         if self.gate is not None:
             assert self.gate.wait(10), "test never released the gate"
         return FakeDecision((10, 20, 50, 60), self.action)
@@ -303,10 +305,11 @@ def test_shutdown_parks_and_refuses_new_work(daemon):
     assert status == 503 and json.loads(body)["error"] == "shutting_down"
 
 
-def test_watchdog_pings_only_while_the_loop_goes_round(tmp_path):
-    """A loop stuck inside a request sends no WATCHDOG=1 (systemd then restarts the daemon)."""
+@pytest.fixture
+def watchdog(tmp_path):
+    """(notifier, drain): a Notifier that pings every 50 ms into a real datagram socket, and
+    drain() -> how many WATCHDOG=1 arrived since the last call."""
     import socket
-    import time
 
     from edge.daemon.sdnotify import Notifier
 
@@ -323,7 +326,13 @@ def test_watchdog_pings_only_while_the_loop_goes_round(tmp_path):
             except BlockingIOError:
                 return n
 
-    notifier = Notifier(env={"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "100000"})  # ping every 50 ms
+    yield Notifier(env={"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "100000"}), drain
+    sock.close()
+
+
+def test_watchdog_pings_only_while_the_loop_goes_round(watchdog):
+    """A loop stuck inside a request sends no WATCHDOG=1 (systemd then restarts the daemon)."""
+    notifier, drain = watchdog
     config = EdgeConfig(port="mem://", listen="127.0.0.1:0", settle_ms=0)
     runtime = ScriptedRuntime()
     runtime.gate = threading.Event()
@@ -349,7 +358,36 @@ def test_watchdog_pings_only_while_the_loop_goes_round(tmp_path):
     finally:
         runtime.gate.set()
         svc.shutdown()
-        sock.close()
+
+
+def test_a_slow_model_gets_the_time_its_warm_up_took_and_the_watchdog_waits_that_long(watchdog):
+    """A decision of a minute (7B on a Jetson) must not fail the 30 s default deadline nor starve the
+    watchdog; a decision far past what the warm-up measured still stops the pings."""
+    notifier, drain = watchdog
+    config = EdgeConfig(port="mem://", listen="127.0.0.1:0", settle_ms=0, deadline_s=0.3)
+    runtime = ScriptedRuntime()
+    runtime.delay_s = 0.6  # twice the whole request deadline
+    svc = Service(config, InstantMount, frame, runtime, notifier=notifier)
+    svc.start(warm=True)
+    try:
+        allowance = svc.decision_allowance_s()
+        assert allowance >= 1.2  # 2x the warm-up decision
+        look = {"instruction": "x", "execute": True, "start_pose": "current", "action_source": "model"}
+        assert svc.call("look", look)["executed"] is True
+        runtime.delay_s, runtime.gate = 0.0, threading.Event()
+        job = svc.submit("look", look)
+        assert runtime.entered.acquire(timeout=5)
+        time.sleep(0.8)
+        assert drain() >= 1  # vouched for while the decision is within its allowance
+        time.sleep(allowance)
+        drain()
+        time.sleep(0.8)
+        assert drain() == 0  # past it: stuck, and systemd would restart the daemon
+    finally:
+        runtime.gate = runtime.gate or threading.Event()
+        runtime.gate.set()
+        svc.shutdown()
+    assert job.done.wait(5)
 
 
 def test_connection_cap_answers_503_without_a_thread():
@@ -432,3 +470,104 @@ def test_shutdown_aborts_the_current_look_even_if_its_abort_flag_is_cleared():
     assert job.done.wait(5) and job.error is not None and job.error.code == "stopped"
     assert Pose(5.0, -2.0, 30.0) not in mount.moves
     assert mount.position() == Pose(0.0, 0.0, 0.0)  # parked
+
+
+# ---------------------------------------------------------------------- issue 12: field findings
+def _raw_http(address: str, request: bytes) -> tuple[int, dict]:
+    """Send `request` as bytes (no client library adding headers) and parse the JSON answer."""
+    import socket
+
+    host, _, port = address.rpartition(":")
+    with socket.create_connection((host, int(port)), timeout=10) as sock:
+        sock.sendall(request)  # with "Connection: close": the answer ends where the stream does
+        data = b""
+        while chunk := sock.recv(65536):
+            data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    return int(head.split()[1]), json.loads(body)
+
+
+BARE_POST = b"POST /v1/%s HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"  # no body, no length
+
+
+def test_stop_and_home_with_no_body_and_no_content_length(daemon):
+    """`curl -X POST localhost:8765/v1/stop` sends neither a body nor a Content-Length."""
+    _, mount, _, client = daemon()
+    stops = mount.stops
+    status, payload = _raw_http(client.address, BARE_POST % b"stop")
+    assert status == 200 and payload["stopped"] is True and mount.stops == stops + 1
+    mount._homed["pan"] = False
+    status, payload = _raw_http(client.address, BARE_POST % b"home")
+    assert status == 200 and mount.homed["pan"]
+    status, payload = _raw_http(client.address, BARE_POST % b"look")
+    assert status == 400 and "instruction" in payload["message"] and payload["fix"]
+
+
+BAD = [("POST", "/v1/look", b'{"instruction": "x", "execute": "yes"}'),
+       ("POST", "/v1/move", b'{}'), ("POST", "/v1/move", b'{"pan_deg": "left"}'),
+       ("POST", "/v1/move", b'{"pan_deg": 1, "deadline_s": -1}'), ("POST", "/v1/home", b'{"axes": ["roll"]}'),
+       ("POST", "/v1/look", b"[1]"), ("GET", "/v1/frame.jpg?id=abc", None),
+       ("POST", "/v1/move", b'{"tilt_deg": 80}'), ("POST", "/v1/debug/fault", b"{}")]
+
+
+@pytest.mark.parametrize("method, path, raw", BAD)
+def test_every_error_answer_carries_a_fix(daemon, method, path, raw):
+    _, _, _, client = daemon()
+    status, _, body = client.request(method, path, raw=raw)
+    payload = json.loads(body)
+    assert status >= 400 and payload["error"] and payload["message"] and payload["fix"], payload
+
+
+def test_every_status_code_the_api_uses_is_in_the_readme_table():
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[3]
+    used = set()
+    for path in (root / "edge" / "daemon").glob("*.py"):
+        text = path.read_text(encoding="utf-8")
+        used |= {int(c) for c in re.findall(r"http_status\s*=\s*(\d{3})", text)}
+        used |= {int(c) for c in re.findall(r"_json\((\d{3})", text)}
+        used |= {int(c) for c in re.findall(r"HTTP/1\.1 (\d{3}) ", text)}
+    readme = (root / "README.md").read_text(encoding="utf-8")
+    section = readme.split("### The local API", 1)[1].split("\n## ", 1)[0]
+    listed = {int(c) for c in re.findall(r"\b([45]\d\d)\b", section)}
+    used = {c for c in used if c >= 400}
+    assert used >= {400, 401, 404, 405, 409, 413, 422, 500, 502, 503, 504}  # the scan finds them
+    assert used <= listed, f"status codes used but not in the README's API section: {sorted(used - listed)}"
+
+
+def test_status_poses_have_no_float_noise(daemon):
+    _, mount, _, client = daemon()
+    mount._pose = Pose(-48.867999999999995, 1.0000000000000002, 12.3456789)
+    pose = client.call("GET", "/v1/status")["mount"]["pose"]
+    assert pose == {"pan_deg": -48.868, "tilt_deg": 1.0, "zoom_units": 12.346}
+
+
+def test_healthz_is_not_ok_with_the_mount_disconnected(daemon):
+    svc, _, _, client = daemon()
+    assert client.call("GET", "/healthz") == {"ok": True, "loop_ok": True, "mount_connected": True,
+                                              "reason": "ok"}
+    svc._mark_lost("the cable was pulled")
+    status, _, body = client.request("GET", "/healthz")
+    payload = json.loads(body)
+    assert status == 503 and payload["ok"] is False and payload["loop_ok"] is True
+    assert "cable was pulled" in payload["reason"] and "/v1/home" in payload["fix"]
+
+
+def test_a_lost_link_is_logged_when_it_happens(daemon, caplog):
+    svc, _, _, _ = daemon()
+    with caplog.at_level("INFO", logger="eyevla"):
+        svc._mark_lost("the cable was pulled")
+    lines = [r.getMessage() for r in caplog.records if "event=mount_lost" in r.getMessage()]
+    assert len(lines) == 1 and "level=error" in lines[0] and "port=mem://test" in lines[0]
+    assert "cable was pulled" in lines[0]
+
+
+def test_a_limit_error_speaks_json_not_python(daemon):
+    _, _, _, client = daemon()
+    status, _, body = client.request("POST", "/v1/move", body={"tilt_deg": 80})
+    payload = json.loads(body)
+    assert status == 422 and "tilt target 80 is outside the soft limits [-45, 45]" in payload["message"]
+    assert "clamp=True" not in body.decode() and "--clamp" not in body.decode()
+    assert '"clamp": true' in payload["fix"]

@@ -191,7 +191,8 @@ def test_daemon_end_to_end(daemon):
     status, err = interrupt_mid_move(client, sims[0], sims[0].disconnect)
     assert status == 503 and err["error"] == "mount_unavailable" and "/v1/home" in err["fix"], err
     assert client.call("GET", "/v1/status")["mount"] is None
-    assert client.call("GET", "/healthz")["ok"] is True
+    status, _, body = client.request("GET", "/healthz")  # the loop runs, the mount is gone: not ok
+    assert status == 503 and json.loads(body)["loop_ok"] is True and not json.loads(body)["mount_connected"]
     sims.append(start_sim(link))
     assert client.call("POST", "/v1/home")["reopened"] is True
     assert client.look("Find the pen.")["executed"]

@@ -163,7 +163,7 @@ def test_load_every_request_answered(sim_daemon):
 
 
 if __name__ == "__main__":  # figures on the demo bundle: python tests/test_daemon_load.py
-    from edge.cli.run import demo_bundle, demo_cache_dir
+    from edge.cli.demo import demo_bundle, demo_cache_dir
 
     daemon = make_daemon(demo_bundle(demo_cache_dir(), print), camera="sim:generate?seed=2&w=448&h=336")
     try:

@@ -1,0 +1,210 @@
+"""`eyevla-edge demo`: with nothing connected, the mock firmware, a virtual camera, the demo model and
+the daemon, a few looks through the API, each printed and drawn on its saved frames.
+
+Nothing heavy is imported at module level: `eyevla-edge --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import click
+
+from edge.cli.run import _box, assemble, describe_look
+
+DEMO_INSTRUCTIONS = ("What is the brand of the {label}?", "Zoom in on the {label}.",
+                     "Read the text on the {label}.")
+DEMO_IMAGE_SIZE = (448, 336)  # model input (and virtual camera frame) width, height in pixels
+
+
+def demo_cache_dir() -> Path:
+    import os
+
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "eyevla-edge"
+
+
+def demo_bundle(cache: Path, say) -> Path:
+    """The demo bundle: built once from a random tiny checkpoint, then reused.
+
+    The build runs `eyevla-export` in a child process: edge never imports the export side (torch,
+    transformers), so a device install without the export extra still runs everything else.
+    """
+    import os
+    import shutil
+    import subprocess
+    from importlib.metadata import version
+
+    bundle = cache / f"demo-bundle-{version('eyevla-edge')}"
+    if (bundle / "manifest.json").exists():
+        say(f"reusing the demo bundle {bundle}")
+        return bundle
+    cache.mkdir(parents=True, exist_ok=True)
+    checkpoint = cache / "demo-checkpoint"
+    shutil.rmtree(checkpoint, ignore_errors=True)
+    w, h = DEMO_IMAGE_SIZE
+    steps = [["tiny", "--out", str(checkpoint), "--size", "tiny", "--seed", "0"],
+             ["build", "--model", str(checkpoint), "--out", str(bundle), "--quantize", "int8",
+              "--image-size", f"{w}x{h}", "--force", "--threads", "1"]]
+    say("building the demo bundle once (a random tiny checkpoint -> ONNX int8, with eyevla-export) ...")
+    t0 = time.monotonic()
+    env = {**os.environ, "HF_HUB_DISABLE_PROGRESS_BARS": "1", "HF_HUB_OFFLINE": "1",
+           "TRANSFORMERS_VERBOSITY": "error"}
+    try:
+        for args in steps:
+            done = subprocess.run([sys.executable, "-m", "export.cli", *args], env=env,
+                                  capture_output=True, text=True)
+            if done.returncode != 0:
+                tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or ["(no output)"]
+                hint = (" (install the export extra: scripts/setup-venv)"
+                        if "No module named" in tail[0] else "")
+                raise click.ClickException(f"building the demo bundle failed at `eyevla-export {args[0]}`: "
+                                           f"{tail[0]}{hint}; or pass --bundle DIR")
+    finally:
+        shutil.rmtree(checkpoint, ignore_errors=True)
+    say(f"built {bundle} in {time.monotonic() - t0:.1f} s")
+    return bundle
+
+
+@click.command("demo")
+@click.option("--bundle", type=click.Path(file_okay=False), help="Use this bundle instead of the demo one.")
+@click.option("--out", type=click.Path(file_okay=False), default="eyevla-demo", show_default=True,
+              help="Where the before/after frames go.")
+@click.option("--seed", type=int, default=1, show_default=True, help="Generated scene.")
+@click.option("-n", "--n", "n_looks", type=int, default=3, show_default=True, help="Instructions to send.")
+@click.option("--action-source", type=click.Choice(["model", "geometry", "check"]), default="model",
+              show_default=True, help="Action from the model, from its box by the geometry, or both "
+                                      "compared (check: both printed and drawn).")
+def demo(bundle: str | None, out: str, seed: int, n_looks: int, action_source: str) -> None:
+    """With nothing connected: mock firmware + virtual camera + demo model, a few looks via the API."""
+    from edge.daemon.api import ApiClient
+    from edge.daemon.config import load_config
+    from edge.daemon.errors import ServiceError
+    from edge.daemon.logs import setup_logging
+
+    setup_logging("warning")
+    say = click.echo
+    say("eyevla-edge demo: mock GRBL firmware on a pty, a virtual PTZ camera on a generated scene, "
+        "the daemon and its HTTP API on loopback.")
+    if bundle is None:
+        bundle = str(demo_bundle(demo_cache_dir(), say))
+        say("NOTE: the demo model has RANDOM weights (no trained reference model exists yet): its boxes "
+            "and actions are noise. The demo shows the pipeline, the timings and the scoring, not "
+            "EyeVLA's accuracy.")
+    w, h = DEMO_IMAGE_SIZE
+    camera_spec = f"sim:generate?seed={seed}&w={w}&h={h}&hfov=58"
+    config = load_config(None, {
+        "port": "sim://?fast=1", "camera": camera_spec, "bundle": bundle, "listen": "127.0.0.1:0",
+        "start_pose": "home", "settle_ms": 0.0, "action_source": action_source, "park": True,
+        "threads": 1,
+    }, default_path=Path("/nonexistent"))
+    t0 = time.monotonic()
+    daemon = assemble(config)
+    say(f"daemon ready on {daemon.server.address} in {time.monotonic() - t0:.1f} s "
+        f"(bundle verified, mock homed, model warm)")
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    client = ApiClient(daemon.server.address, timeout_s=60)
+    camera = daemon.camera
+    labels = _visible_labels(camera)
+    verdicts = []
+    try:
+        for i in range(n_looks):
+            label = labels[i % len(labels)]
+            instruction = DEMO_INSTRUCTIONS[i % len(DEMO_INSTRUCTIONS)].format(label=label)
+            say(f"\n[{i + 1}/{n_looks}] POST /v1/look {json.dumps({'instruction': instruction})}")
+            try:
+                got = client.look(instruction)
+            except ServiceError as exc:
+                say(f"  error: {exc.message}")
+                continue
+            start = tuple(got["start_pose"].values())
+            truth = camera.targets(start).get(label)
+            say(f"  target   {label} at {_box(truth)} in the start frame (truth from the scene)")
+            say("  " + describe_look(got).replace("\n", "\n  "))
+            _save_demo_frames(client, got, camera, out_dir / f"look{i + 1}", instruction, label)
+            if truth is not None:  # what a correct box would have given: checks geometry and scoring
+                say("  " + _reference_line(camera, label, truth, start))
+            try:
+                verdict = camera.score(label)
+                verdicts.append(verdict.ok)
+                say(f"  completion ({label}): {'MET' if verdict.ok else 'not met'}  "
+                    f"({_verdict_text(verdict)})")
+            except ValueError as exc:  # the target is behind the camera after the move
+                verdicts.append(False)
+                say(f"  completion ({label}): not met ({exc})")
+            say(f"  frames   {out_dir}/look{i + 1}-before.jpg, {out_dir}/look{i + 1}-after.jpg")
+    finally:
+        daemon.stop()
+    met = sum(verdicts)
+    say(f"\ncompletion criterion met {met}/{len(verdicts)} (random weights: expect about 0). "
+        f"Mount parked. Frames in {out_dir}/.")
+    if len(verdicts) < n_looks:
+        sys.exit(1)
+
+
+def _save_demo_frames(client: Any, got: dict[str, Any], camera: Any, stem: Path, instruction: str,
+                      label: str) -> None:
+    """Save one look's before/after frames (`<stem>-before.jpg`, `-after.jpg`) with the instruction, the
+    target's true box and, on the before-frame, the model's box and where its action leads drawn on."""
+    import cv2
+    import numpy as np
+
+    from edge.actions import Action
+    from edge.inference.overlay import annotate
+
+    d = got["decision"]
+
+    def action(key: str) -> Any:
+        return Action(**d[key]) if d.get(key) else None
+
+    for key, name in (("before_frame_url", "before"), ("after_frame_url", "after")):
+        if not got.get(key):
+            continue
+        p = got["start_pose" if name == "before" else "final_pose"]
+        pose = (p["pan_deg"], p["tilt_deg"], p["zoom_units"])
+        frame = cv2.imdecode(np.frombuffer(client.frame(got[key]), np.uint8), cv2.IMREAD_COLOR)
+        drawn = {"box": d.get("bbox"), "action": action("action"),
+                 "action_source": d.get("action_source", "model"),
+                 "geometry_action": action("geometry_action") if d.get("action_source") == "check" else None}
+        image = annotate(frame, camera=camera.camera_model, pose=pose, truth=camera.targets(pose).get(label),
+                         instruction=f"{name}: {instruction}", **(drawn if name == "before" else {}),
+                         caption=None if name == "before" else
+                         f"after: pan {pose[0]:+.1f} deg  tilt {pose[1]:+.1f} deg  zoom {pose[2]:.0f}")
+        cv2.imwrite(f"{stem}-{name}.jpg", image)
+
+
+def _verdict_text(verdict: Any) -> str:
+    dx, dy = verdict.centre_offset
+    # A target not wholly in view has no fill worth printing: its projected box runs off the frame.
+    fill = f"fill {verdict.fill:.0%} (>= 35%)" if verdict.inside else "fill n/a (not wholly in the frame)"
+    inside = "yes" if verdict.inside else "no"
+    return f"inside frame {inside}, centre offset {dx:.0%}/{dy:.0%} (<= 10%), {fill}"
+
+
+def _visible_labels(camera: Any) -> list[str]:
+    """Scene objects wholly in view from the home pose first, then the rest."""
+    boxes = camera.targets((0.0, 0.0, 0.0))
+    w, h = camera.camera_model.width_px, camera.camera_model.height_px
+    seen = [k for k, b in boxes.items()
+            if b is not None and b[0] >= 0 and b[1] >= 0 and b[2] <= w and b[3] <= h]
+    return seen + [k for k in boxes if k not in seen]
+
+
+def _reference_line(camera: Any, label: str, truth: Any, start: tuple[float, float, float]) -> str:
+    """The geometric action from the TRUE box, and whether it would meet the completion criterion."""
+    from edge.geometry import bbox_to_action
+
+    try:
+        ideal = bbox_to_action(truth, camera.camera_model, start)
+        end = (start[0] + ideal.pan_deg, start[1] + ideal.tilt_deg, start[2] + ideal.zoom_units)
+        met = camera.score(label, pose=end).ok
+    except ValueError as exc:
+        return f"reference: no geometric action from the true box ({exc})"
+    return (f"reference: from the TRUE box the geometry gives pan {ideal.pan_deg:+.1f}°  tilt "
+            f"{ideal.tilt_deg:+.1f}°  zoom {ideal.zoom_units:+.0f} -> completion "
+            f"{'MET' if met else 'not met'} (not executed)")

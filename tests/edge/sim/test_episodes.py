@@ -1,0 +1,72 @@
+"""Episodes: reproducible from (seed, index), disjoint splits, truth consistent with the camera."""
+
+from __future__ import annotations
+
+import pytest
+
+from edge.geometry import bbox_to_action
+from edge.sim.episodes import (
+    INSTRUCTION_TEMPLATES,
+    SPLIT_SCENE_SEEDS,
+    EpisodeError,
+    EpisodeSettings,
+    make_episode,
+    make_episodes,
+    scene_seed,
+)
+
+SETTINGS = EpisodeSettings.from_spec("sim:generate?w=224&h=168&scene_scale=0.5")
+
+
+def test_same_seed_and_index_give_the_same_episode():
+    a, b = make_episode(3, 5, SETTINGS), make_episode(3, 5, SETTINGS)
+    assert a.to_dict() == b.to_dict()
+    assert make_episode(3, 6, SETTINGS).to_dict() != a.to_dict()
+    assert make_episode(4, 5, SETTINGS).to_dict() != a.to_dict()
+
+
+def test_eval_and_train_scene_seeds_lie_in_disjoint_ranges():
+    (elo, ehi), (tlo, thi) = SPLIT_SCENE_SEEDS["eval"], SPLIT_SCENE_SEEDS["train"]
+    assert ehi <= tlo or thi <= elo
+    for seed in range(5):
+        for scene in range(5):
+            assert elo <= scene_seed("eval", seed, scene) < ehi
+            assert tlo <= scene_seed("train", seed, scene) < thi
+    train = EpisodeSettings.from_spec("sim:generate?w=224&h=168&scene_scale=0.5", split="train")
+    assert make_episode(0, 0, train).scene_seed != make_episode(0, 0, SETTINGS).scene_seed
+
+
+def test_truth_is_the_virtual_cameras_box_and_the_geometrys_action():
+    episodes = list(make_episodes(1, 24, SETTINGS))
+    for ep in episodes:
+        cam = ep.open_camera()
+        assert cam.targets(ep.start_pose)[ep.label] == ep.truth_box
+        assert ep.truth_action == bbox_to_action(ep.truth_box, ep.camera, ep.start_pose)
+        assert ep.visible_share >= SETTINGS.min_visible
+        assert ep.template in INSTRUCTION_TEMPLATES and ep.label in ep.instruction
+        for v, (lo, hi) in zip(ep.start_pose, SETTINGS.limits, strict=True):
+            assert lo <= v <= hi
+        end = tuple(s + a for s, a in zip(ep.start_pose, ep.truth_action.as_dict().values(), strict=True))
+        assert cam.score(ep.label, pose=end).ok  # every episode can be completed
+    shares = [ep.visible_share for ep in episodes]
+    assert any(s == 1.0 for s in shares) and any(s < 1.0 for s in shares)  # wholly and partly visible
+    assert len({ep.scene_seed for ep in episodes}) == 24 // SETTINGS.episodes_per_scene
+
+
+@pytest.mark.parametrize("spec, words", [
+    ("sim:generate?seed=3", "drop seed="),
+    ("sim:scene.png", "generated scenes"),
+    ("sim:generate?bogus=1", "unknown key"),
+])
+def test_a_bad_camera_template_names_the_problem(spec, words):
+    with pytest.raises(EpisodeError, match=words):
+        EpisodeSettings.from_spec(spec)
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(EpisodeError, match="split"):
+        EpisodeSettings(split="test")
+    with pytest.raises(EpisodeError, match="start_pan"):
+        EpisodeSettings(start_pan=(5.0, -5.0))
+    with pytest.raises(EpisodeError, match="no completable target"):
+        make_episode(0, 0, EpisodeSettings(start_pan=(160.0, 160.0), start_tilt=(40.0, 40.0)))

@@ -1,0 +1,90 @@
+"""The device install as the README writes it: a fresh venv, `pip install <repo>` (no torch), one
+decision with `eyevla-edge infer`; `eyevla-export` there says in one line what is missing; then the
+README's swap of onnxruntime for a provider wheel (onnxruntime-openvino) and the decision again.
+
+Slow (a real pip install from PyPI, about a minute with a warm pip cache); CI runs it.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+
+def _run(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=timeout)
+
+
+def _infer(venv: Path, bundle: Path, image: Path, *extra: str) -> dict:
+    done = _run([str(venv / "bin" / "eyevla-edge"), "infer", "--bundle", str(bundle), "--image", str(image),
+                 "--instruction", "find the cup", "--json", *extra], cwd=image.parent)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return json.loads(done.stdout)
+
+
+@pytest.fixture(scope="module")
+def device_venv(tmp_path_factory) -> Path:
+    """A venv with `pip install <a copy of the repo>` (the copy keeps build/ out of the working tree)."""
+    work = tmp_path_factory.mktemp("device")
+    src = work / "src"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".venv", ".git", "build", "*.egg-info", "tests",
+                                                              "__pycache__", "bench", "eyevla-demo"))
+    venv = work / "venv"
+    assert _run([sys.executable, "-m", "venv", str(venv)], cwd=work).returncode == 0
+    pip = [str(venv / "bin" / "python"), "-m", "pip", "install", "-q", "--disable-pip-version-check"]
+    done = _run([*pip, str(src)], cwd=work, timeout=500)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return venv
+
+
+@pytest.fixture(scope="module")
+def image(tmp_path_factory) -> Path:
+    import cv2
+
+    path = tmp_path_factory.mktemp("img") / "frame.png"
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(path), rng.integers(0, 255, (168, 224, 3), dtype=np.uint8))
+    return path
+
+
+def test_the_device_install_has_no_torch_and_decides(device_venv, tiny_bundle_int8, image):
+    py = str(device_venv / "bin" / "python")
+    probe = _run([py, "-c", "import importlib.util as u; print([m for m in ('torch', 'transformers', 'onnx') "
+                            "if u.find_spec(m)])"], cwd=image.parent)
+    assert probe.stdout.strip() == "[]", probe.stdout + probe.stderr
+    got = _infer(device_venv, tiny_bundle_int8, image)
+    assert len(got["bbox"]) == 4 and set(got["action"]) == {"pan_deg", "tilt_deg", "zoom_units"}
+    # the build side on a device install: one line naming what is missing and how to get it, exit 2
+    done = _run([str(device_venv / "bin" / "eyevla-export"), "tiny", "--out", str(image.parent / "ck")],
+                cwd=image.parent)
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1 and "torch" in done.stderr
+    assert "pip install 'eyevla-edge[export]'" in done.stderr
+
+
+def test_the_readme_swap_to_onnxruntime_openvino(device_venv, tiny_bundle_int8, image):
+    py = str(device_venv / "bin" / "python")
+    before = _infer(device_venv, tiny_bundle_int8, image)
+    # the README's steps: the provider wheel replaces the CPU one (both install the `onnxruntime` package)
+    for step in (["uninstall", "-y", "onnxruntime"], ["install", "-q", "onnxruntime-openvino"]):
+        done = _run([py, "-m", "pip", *step, "--disable-pip-version-check"], cwd=image.parent, timeout=500)
+        assert done.returncode == 0, done.stdout + done.stderr
+    providers = _run([py, "-c", "import onnxruntime as o; print(','.join(o.get_available_providers()))"],
+                     cwd=image.parent)
+    assert providers.returncode == 0, providers.stderr
+    assert "OpenVINOExecutionProvider" in providers.stdout and "CPUExecutionProvider" in providers.stdout
+    after = _infer(device_venv, tiny_bundle_int8, image, "--provider", "CPUExecutionProvider")
+    assert after["bbox"] == before["bbox"] and after["action"] == before["action"]  # same CPU kernels
+    # OpenVINO's own EP on this CPU (the NUC's case): it must decide; equal answers are not promised
+    ov = _infer(device_venv, tiny_bundle_int8, image, "--provider", "OpenVINOExecutionProvider",
+                "--provider", "CPUExecutionProvider")
+    assert len(ov["bbox"]) == 4 and set(ov["action"]) == {"pan_deg", "tilt_deg", "zoom_units"}
