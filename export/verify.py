@@ -260,13 +260,16 @@ class VerifyReport:
     grammar_agreement: float | None = None  # share of prompts with identical bbox + action
     grammar_path: str = ""  # which bundle-side decoder produced them
     failures: list[str] = field(default_factory=list)
+    weight_format: str = ""  # the decoder's (bundle.weight_format): int8, nbits8, nbits4, fp32
 
     @property
     def passed(self) -> bool:
         return not self.failures
 
     def format(self) -> str:
-        lines = [f"bundle: {self.quantization}, {self.n_prompts} prompts, {self.steps} greedy tokens each"]
+        kind = self.quantization if self.weight_format in ("", self.quantization) else \
+            f"{self.quantization} (weights {self.weight_format})"
+        lines = [f"bundle: {kind}, {self.n_prompts} prompts, {self.steps} greedy tokens each"]
         lines += [f"  max abs diff {name:8s} {value:.3g}" for name, value in self.graph_diffs.items()]
         lines.append(f"  greedy tokens identical: {self.greedy_prompt_agreement:.1%} of prompts, "
                      f"{self.greedy_token_agreement:.1%} of tokens before the first divergence")
@@ -320,7 +323,7 @@ def verify_bundle(model_dir: str | Path, bundle_dir: str | Path, *, n_prompts: i
         raise ValueError(f"{bundle_dir} has lm_head of {bundle.text.vocab_size} rows but {model_dir} has "
                          f"{model.lm_head.weight.shape[0]}: the bundle was not exported from this checkpoint")
     ort_model = OrtBundle(bundle, threads=threads)
-    report = VerifyReport(bundle.quantization, n_prompts, steps)
+    report = VerifyReport(bundle.quantization, n_prompts, steps, weight_format=bundle.weight_format)
     grammar = make_grammar(bundle)
     device = _device_decoder(bundle_dir, threads)
     same_prompts = same_tokens = total_tokens = same_grammar = 0

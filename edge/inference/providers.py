@@ -6,12 +6,14 @@ name with optional `:key=value;key=value` options, passed to onnxruntime as that
     cpu
     cuda:device_id=0,cpu
     tensorrt:trt_engine_cache_path=/var/lib/eyevla/trt;fp16=1,cuda,cpu
-    openvino:device_type=CPU;precision=BF16,cpu
+    openvino:device_type=CPU;precision=ACCURACY,cpu
 
 Names: `cpu`, `cuda`, `tensorrt` (`trt`), `openvino` (`ov`), `dml`, `coreml`, or onnxruntime's own
 (`CUDAExecutionProvider`). TensorRT's short keys `fp16`, `int8` and `cache` mean `trt_fp16_enable`,
 `trt_int8_enable` and `trt_engine_cache_path` (a cache path also turns `trt_engine_cache_enable` on).
 In edge.toml the same text goes in a list, one entry per provider: `providers = ["cuda:device_id=0"]`.
+OpenVINO's CPU device takes `precision` FP32 or ACCURACY only (BF16 is refused, and onnxruntime then
+runs the graph on its CPU EP: the placement check catches that); bf16 needs its `load_config` JSON.
 
 Fallback: without `cpu` in the list, a node no listed provider can run is not quietly given to the
 CPU. A graph whose heavy nodes (matrix products, convolutions, attention) would land on the CPU is an

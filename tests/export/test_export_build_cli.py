@@ -115,3 +115,11 @@ def test_consolidation_deletes_each_per_tensor_file_once_copied(tmp_path):
     proto = onnx.load(str(dst_dir / "m.onnx"), load_external_data=False)
     locations = {e.value for t in proto.graph.initializer for e in t.external_data if e.key == "location"}
     assert locations == {"m.onnx.data"}
+
+
+def test_verify_report_names_the_weight_format():
+    from export.verify import VerifyReport
+
+    assert VerifyReport("int8", 5, 16, weight_format="nbits4").format().startswith(
+        "bundle: int8 (weights nbits4), 5 prompts")
+    assert VerifyReport("fp32", 5, 16, weight_format="fp32").format().startswith("bundle: fp32, 5 prompts")
