@@ -213,5 +213,45 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
     click.echo(f"wrote {size} stand-in checkpoint to {path}")
 
 
+@main.command("train")
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="Checkpoint directory (what `build --model` reads), plus train-state.pt, train-log.json, "
+                   "loss.png.")
+@click.option("--steps", type=click.IntRange(1), default=None,
+              help="Optimizer steps (with --minutes: whichever ends first).")
+@click.option("--minutes", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Wall-clock budget in minutes, resumed runs included.")
+@click.option("--device", default="cpu", show_default=True, help="cpu or cuda (cuda:N).")
+@click.option("--resume", is_flag=True, help="Continue the run in --out (optimizer, step, data position).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Weights and training episodes.")
+@click.option("--size", type=click.Choice(["tiny", "reference"]), default="reference", show_default=True,
+              help="tiny: the test checkpoint's shape; reference: ~3M parameters (vision 4x128, LM 4x192).")
+@click.option("--batch", type=click.IntRange(1), default=16, show_default=True)
+@click.option("--lr", type=float, default=1e-3, show_default=True, help="AdamW peak learning rate.")
+@click.option("--aux", type=click.Choice(["pointer", "none"]), default="pointer", show_default=True,
+              help="pointer: also train a head at <|box_start|> to pick the image token of the target's "
+                   "centre; none: the answer loss alone (the control).")
+@click.option("--eval-count", type=click.IntRange(0), default=50, show_default=True,
+              help="Held-out eval-split episodes per evaluation (0: none).")
+@click.option("--eval-minutes", type=float, default=5.0, show_default=True, help="Minutes between evals.")
+@click.option("--checkpoint-minutes", type=float, default=5.0, show_default=True,
+              help="Minutes between checkpoints.")
+@click.option("--threads", type=int, default=1, show_default=True, help="torch CPU threads.")
+def train_command(out: str, steps: int | None, minutes: float | None, device: str, resume: bool, seed: int,
+                  size: str, batch: int, lr: float, aux: str, eval_count: int, eval_minutes: float,
+                  checkpoint_minutes: float, threads: int) -> None:
+    """Train a small EyeVLA (Qwen2.5-VL architecture) from scratch on virtual-camera episodes."""
+    require_build_side("train")
+    from export.train import TrainConfig, TrainError, train
+
+    cfg = TrainConfig(out=out, steps=steps, minutes=minutes, device=device, seed=seed, size=size, batch=batch,
+                      lr=lr, aux=aux, eval_count=eval_count, eval_s=eval_minutes * 60,
+                      checkpoint_s=checkpoint_minutes * 60, threads=threads)
+    try:
+        train(cfg, resume=resume, say=click.echo)
+    except (TrainError, ValueError, OSError) as exc:
+        raise click.ClickException(str(exc)) from exc
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -30,6 +30,7 @@ import numpy as np
 
 from edge.actions import DEFAULT_VOCABULARY, Action
 from edge.geometry import BBox, CameraModel, Pose, bbox_to_action
+from edge.sim.scene import FLAVOURS
 from edge.sim.virtual_camera import VirtualPTZCamera, camera_model_from_options, parse_sim_spec
 
 INSTRUCTION_TEMPLATES: tuple[str, ...] = (
@@ -78,6 +79,7 @@ class EpisodeSettings:
     limits: tuple[tuple[float, float], ...] = ((-170.0, 170.0), (-45.0, 45.0), (0.0, 900.0))
     min_visible: float = 0.3
     split: str = "eval"
+    flavour: str = "textured"  # the generated scenes' flavour (edge.sim.scene.FLAVOURS)
 
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
@@ -90,6 +92,8 @@ class EpisodeSettings:
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise EpisodeError(f"{name} = {(lo, hi)} must be a finite range (min <= max)")
+        if self.flavour not in FLAVOURS:
+            raise EpisodeError(f"flavour {self.flavour!r} is unknown; use one of {FLAVOURS}")
         if len(self.limits) != 3 or any(lo > hi for lo, hi in self.limits):
             raise EpisodeError(f"limits = {self.limits} must be three (min, max) ranges: pan, tilt, zoom")
 
@@ -112,7 +116,8 @@ class EpisodeSettings:
         except ValueError as exc:
             raise EpisodeError(f"camera template {spec!r}: {exc}") from None
         found = {"camera": camera, "noise": opt.get("noise", 0.0), "blur": opt.get("blur", 0.0),
-                 "n_objects": opt.get("objects", 8), "scene_scale": opt.get("scene_scale", 1.0)}
+                 "n_objects": opt.get("objects", 8), "scene_scale": opt.get("scene_scale", 1.0),
+                 "flavour": opt.get("flavour", "textured")}
         return cls(**{**found, **overrides})
 
 
@@ -209,6 +214,8 @@ def _scene_camera(scene: int, settings: EpisodeSettings,
                   pose_source: Callable[[], Any] | None = None) -> VirtualPTZCamera:
     spec = (f"sim:generate?seed={scene}&objects={settings.n_objects}&scene_scale={settings.scene_scale}"
             f"&noise={settings.noise}&blur={settings.blur}")
+    if settings.flavour != "textured":  # the default's spec stays as it was
+        spec += f"&flavour={settings.flavour}"
     return VirtualPTZCamera.from_spec(spec, pose_source=pose_source, camera=settings.camera)
 
 

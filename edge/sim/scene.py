@@ -33,6 +33,15 @@ GENERATED_VFOV_DEG = 136.0
 DEFAULT_FILE_SCENE_HFOV_DEG = 136.0
 LABELS = ("pen", "cup", "book", "phone", "bottle", "clock", "plant", "remote", "mug", "lamp", "sign",
           "keys", "wallet", "card", "badge", "box")
+# Scene flavours: "textured" (random card colours, the default) or "appearance" (each label always has
+# its own colour and shape, so a small vision tower can tell objects apart without reading the label).
+FLAVOURS = ("textured", "appearance")
+_APPEARANCE_COLOURS = ((40, 40, 230), (230, 90, 30), (40, 200, 40), (0, 220, 240), (220, 40, 220),
+                       (240, 240, 240), (0, 140, 255), (120, 40, 120))  # BGR: red, blue, green, yellow, ...
+_APPEARANCE_SHAPES = ("circle", "square", "triangle", "diamond", "cross")
+# Label i: colour i % 8, shape 3i % 5, so no two labels share both (i mod 40 is unique for i < 16).
+APPEARANCES: dict[str, tuple[tuple[int, int, int], str]] = {
+    label: (_APPEARANCE_COLOURS[i % 8], _APPEARANCE_SHAPES[3 * i % 5]) for i, label in enumerate(LABELS)}
 
 
 class SceneError(ValueError):
@@ -184,19 +193,53 @@ def _draw_object(img: np.ndarray, rng: np.random.Generator, box: tuple[int, int,
     cv2.putText(img, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thickness, cv2.LINE_AA)
 
 
+def _draw_appearance(img: np.ndarray, box: tuple[int, int, int, int], label: str) -> None:
+    """An "appearance" object: its label's own shape in its own colour filling the box, outlined dark,
+    with the label written small in the middle."""
+    x1, y1, x2, y2 = box
+    colour, shape = APPEARANCES[label]
+    w, h = x2 - x1, y2 - y1
+    cx, cy = (x1 + x2) // 2, (y1 + y2) // 2
+    if shape == "square":
+        pts = np.array([(x1, y1), (x2 - 1, y1), (x2 - 1, y2 - 1), (x1, y2 - 1)])
+    elif shape == "triangle":
+        pts = np.array([(cx, y1), (x2 - 1, y2 - 1), (x1, y2 - 1)])
+    elif shape == "diamond":
+        pts = np.array([(cx, y1), (x2 - 1, cy), (cx, y2 - 1), (x1, cy)])
+    elif shape == "cross":
+        a, b = w // 3, h // 3
+        pts = np.array([(x1 + a, y1), (x2 - a, y1), (x2 - a, y1 + b), (x2 - 1, y1 + b), (x2 - 1, y2 - b),
+                        (x2 - a, y2 - b), (x2 - a, y2 - 1), (x1 + a, y2 - 1), (x1 + a, y2 - b), (x1, y2 - b),
+                        (x1, y1 + b), (x1 + a, y1 + b)])
+    else:  # circle: an ellipse filling the box
+        pts = cv2.ellipse2Poly((cx, cy), (max(1, w // 2), max(1, h // 2)), 0, 0, 360, 10)
+    pts = pts.astype(np.int32).reshape(-1, 1, 2)
+    cv2.fillPoly(img, [pts], colour, cv2.LINE_AA)
+    cv2.polylines(img, [pts], True, (20, 20, 20), max(1, min(w, h) // 16), cv2.LINE_AA)
+    (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 1.0, 1)
+    scale = min(0.4 * w / tw, 0.2 * h / th)
+    (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.putText(img, label, (cx - tw // 2, cy + th // 2), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1,
+                cv2.LINE_AA)
+
+
 def _scene_px(cam: CameraModel, pan_deg: float, tilt_deg: float) -> tuple[float, float]:
     return cam.project(pan_tilt_to_ray(pan_deg, tilt_deg), 0.0)
 
 
 def generate_scene(seed: int = 0, *, n_objects: int = 8, scale: float = 1.0,
-                   view_hfov_deg: float = 58.0) -> Scene:
+                   view_hfov_deg: float = 58.0, flavour: str = "textured") -> Scene:
     """A textured scene with `n_objects` labelled objects at known boxes, deterministic in `seed`.
 
     Objects sit within pan ±24°, tilt ±17° of the centre (inside the zoom-0 view of a 58° camera at the
     base pose, and one codec action away); their larger side spans 2.5° to 12°, and at least two are
     small (<= 4°) and far from the centre. `scale` is scene pixels per view pixel at zoom 0 for a camera
     of `view_hfov_deg` (raise it for sharper zoomed views; memory grows with its square).
+    `flavour` "appearance" draws each label as its own shape and colour (`APPEARANCES`), and with
+    fewer than three objects drops the small-and-far rule (a curriculum's first, easy scenes).
     """
+    if flavour not in FLAVOURS:
+        raise SceneError(f"scene flavour {flavour!r} is unknown; use one of {FLAVOURS}")
     if not 1 <= n_objects <= len(LABELS):
         raise SceneError(f"n_objects = {n_objects} must lie in 1..{len(LABELS)}")
     if not 0.25 <= scale <= 4.0:
@@ -214,7 +257,7 @@ def generate_scene(seed: int = 0, *, n_objects: int = 8, scale: float = 1.0,
     objects: list[SceneObject] = []
     for i, label in enumerate(labels):
         for _attempt in range(200):
-            if i < 2:  # small and far from the centre, in opposite corners
+            if i < 2 and (flavour == "textured" or n_objects >= 3):  # small and far, opposite corners
                 side = float(rng.uniform(2.5, 4.0))
                 pan = float(rng.uniform(17.0, 23.0)) * (1 if i == 0 else -1)
                 tilt = float(rng.uniform(11.0, 16.0)) * (1 if i == 0 else -1)
@@ -233,7 +276,10 @@ def generate_scene(seed: int = 0, *, n_objects: int = 8, scale: float = 1.0,
         else:
             raise SceneError(f"could not place {n_objects} objects without overlap; use fewer")
         boxes.append(box)
-        _draw_object(img, rng, box, str(label))
+        if flavour == "appearance":
+            _draw_appearance(img, box, str(label))
+        else:
+            _draw_object(img, rng, box, str(label))
         objects.append(SceneObject(str(label), tuple(float(c) for c in box)))
     return Scene(img, GENERATED_HFOV_DEG, tuple(objects))
 

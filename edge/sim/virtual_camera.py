@@ -17,7 +17,8 @@ Source strings (`open_camera("sim:…")`):
 Keys: hfov, vfov (truth FOV at zoom 0, degrees), w, h (frame pixels), units_per_x (zoom units per 1x
 of magnification), zoom_max (units), cx, cy (principal point minus frame centre, pixels, right/down),
 noise (Gaussian sigma, grey levels), blur (Gaussian sigma, pixels), seed, objects, scene_scale
-(generated scenes), scene_hfov (image scenes), distance (board scenes, metres; default 1), k1 (radial
+(generated scenes), flavour (generated scenes: textured, the default, or appearance: each label its
+own colour and shape), scene_hfov (image scenes), distance (board scenes, metres; default 1), k1 (radial
 lens distortion, OpenCV's model x_d = x_u·(1 + k1·r²) in normalised coordinates, at every zoom; the
 target boxes ignore it).
 """
@@ -54,14 +55,14 @@ from edge.sim.scene import Scene, SceneError, board_scene, generate_scene
 SPEC_KEYS: dict[str, type] = {
     "hfov": float, "vfov": float, "w": int, "h": int, "units_per_x": float, "zoom_max": float,
     "cx": float, "cy": float, "noise": float, "blur": float, "seed": int, "objects": int,
-    "scene_scale": float, "scene_hfov": float, "distance": float, "k1": float,
+    "scene_scale": float, "scene_hfov": float, "distance": float, "k1": float, "flavour": str,
 }
 
 
 @functools.lru_cache(maxsize=4)
-def _generated(seed: int, n_objects: int, scale: float) -> Scene:
+def _generated(seed: int, n_objects: int, scale: float, flavour: str = "textured") -> Scene:
     """Generated scenes are cached (read-only images): several sources of one seed share one."""
-    scene = generate_scene(seed, n_objects=n_objects, scale=scale)
+    scene = generate_scene(seed, n_objects=n_objects, scale=scale, flavour=flavour)
     scene.image.flags.writeable = False
     return scene
 
@@ -165,11 +166,12 @@ class VirtualPTZCamera(FrameSource):
             if "scene_hfov" in opt:
                 raise ValueError(f"virtual camera {spec!r}: scene_hfov is for image scenes; a generated "
                                  f"scene has its own")
-            scene = _generated(seed, opt.get("objects", 8), opt.get("scene_scale", 1.0))
+            scene = _generated(seed, opt.get("objects", 8), opt.get("scene_scale", 1.0),
+                               opt.get("flavour", "textured"))
         elif scene_part.endswith(".json"):
             scene = _board(scene_part, opt.get("distance", 1.0), seed)
         else:
-            for key in ("objects", "scene_scale"):
+            for key in ("objects", "scene_scale", "flavour"):
                 if key in opt:
                     raise ValueError(f"virtual camera {spec!r}: {key} is only for sim:generate")
             scene = Scene.load(scene_part, hfov_deg=opt.get("scene_hfov"))

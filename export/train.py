@@ -1,0 +1,397 @@
+"""`eyevla-export train`: train a small Qwen2.5-VL EyeVLA from scratch on virtual-camera episodes.
+
+The model is `Qwen2_5_VLForConditionalGeneration` with `export.tiny`'s tokenizer (Qwen's specials + the
+43 action tokens) and config builder (`--size tiny`, or `reference`: the notes' prototype-B shape,
+~3M parameters). Samples come from `export.train_data` (train split, curriculum); the loss is the
+answer tokens' cross-entropy, plus, with `aux="pointer"`, a pointer loss: at `<|box_start|>` a small
+head scores every merged image token against the hidden state there and is trained to pick the token
+holding the target's centre (REFERENCE-MODEL-NOTES.md: supervise the language model's choice).
+
+`--out` is the checkpoint directory itself, exactly what `eyevla-export build` reads (config,
+safetensors, tokenizer, preprocessor_config.json), written every `checkpoint_s` and at the end, with
+`train-state.pt` (optimizer, step, data position, pointer head) for `--resume`, `train-log.json` and
+`loss.png`. A held-out eval (eval-split episodes, grammar-constrained greedy decoding with
+`export.verify.torch_greedy`) runs every `eval_s` and at the end.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from export.progress import format_seconds
+from export.train_data import (
+    DEFAULT_CAMERA_SPEC,
+    DEFAULT_IMAGE_SIZE,
+    Curriculum,
+    Sample,
+    SampleEncoder,
+    SampleStream,
+    default_settings,
+    eval_samples,
+    iou,
+)
+
+SIZES = ("tiny", "reference")
+AUX_LOSSES = ("none", "pointer")
+STATE_FILE = "train-state.pt"
+LOG_FILE = "train-log.json"
+PLOT_FILE = "loss.png"
+# The reference size: REFERENCE-MODEL-NOTES.md's prototype B (vision 4 blocks of 128, LM 4 layers of 192).
+REFERENCE_TEXT = dict(hidden_size=192, intermediate_size=512, num_hidden_layers=4, num_attention_heads=6,
+                      num_key_value_heads=2,
+                      rope_parameters={"rope_type": "default", "rope_theta": 1e4, "mrope_section": [4, 6, 6]})
+REFERENCE_VISION = dict(depth=4, hidden_size=128, intermediate_size=256, num_heads=4,
+                        fullatt_block_indexes=[1, 3])
+
+
+class TrainError(ValueError):
+    """Training options or an output directory that cannot work (the message names the fix)."""
+
+
+@dataclass
+class TrainConfig:
+    """One run's settings (saved in the log; a resumed run keeps the model and data settings)."""
+
+    out: str
+    steps: int | None = None
+    minutes: float | None = None
+    device: str = "cpu"
+    seed: int = 0
+    size: str = "reference"
+    batch: int = 16
+    lr: float = 1e-3
+    warmup_steps: int = 50
+    weight_decay: float = 0.01
+    aux: str = "pointer"
+    aux_weight: float = 1.0
+    eval_count: int = 50
+    eval_s: float = 300.0
+    checkpoint_s: float = 300.0
+    log_every: int = 10
+    image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE
+    camera_spec: str = DEFAULT_CAMERA_SPEC
+    threads: int = 1  # 2 threads on a shared 2-core machine were 100x slower per op than 1
+
+    def check(self) -> None:
+        if self.steps is None and self.minutes is None:
+            raise TrainError("give --steps N or --minutes M (or both: whichever ends first)")
+        if (self.steps is not None and self.steps < 1) or (self.minutes is not None and self.minutes <= 0):
+            raise TrainError(f"--steps ({self.steps}) must be >= 1 and --minutes ({self.minutes}) > 0")
+        if self.size not in SIZES:
+            raise TrainError(f"--size {self.size!r} is unknown; use one of {SIZES}")
+        if self.aux not in AUX_LOSSES:
+            raise TrainError(f"--aux {self.aux!r} is unknown; use one of {AUX_LOSSES}")
+        if self.batch < 1 or self.lr <= 0:
+            raise TrainError(f"batch ({self.batch}) must be >= 1 and lr ({self.lr}) > 0")
+
+
+# ---------------------------------------------------------------------------------- the model
+def build_model(size: str, tokenizer, seed: int):
+    """A random-init EyeVLA model of `size`, from export.tiny's config (reference: bigger layers)."""
+    import torch
+    from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+
+    from edge.actions import DEFAULT_VOCABULARY
+    from export.tiny import _config
+
+    config = _config("tiny", tokenizer)
+    if size == "reference":
+        data = config.to_dict()
+        data["text_config"].update(REFERENCE_TEXT)
+        data["text_config"].pop("layer_types", None)  # derived again from the new layer count
+        data["vision_config"].update(REFERENCE_VISION, out_hidden_size=REFERENCE_TEXT["hidden_size"])
+        config = Qwen2_5_VLConfig(**data)
+    torch.manual_seed(seed)
+    model = Qwen2_5_VLForConditionalGeneration(config)
+    rows = config.text_config.vocab_size + len(DEFAULT_VOCABULARY)  # as export.tiny: + the action tokens
+    model.resize_token_embeddings(rows, mean_resizing=False)
+    model.generation_config.do_sample = False
+    return model
+
+
+def pointer_head(hidden: int):
+    """The pointer loss's head: query (at <|box_start|>) and key (image tokens) projections."""
+    import torch
+
+    return torch.nn.ModuleDict({"q": torch.nn.Linear(hidden, 64), "k": torch.nn.Linear(hidden, 64)})
+
+
+def collate(samples: list[Sample], pad_id: int, image_pad_id: int, device: str) -> dict[str, Any]:
+    """A right-padded batch: model inputs, answer targets (-100 elsewhere), pointer targets."""
+    import torch
+
+    seq = max(len(s.input_ids) for s in samples)
+    ids = np.full((len(samples), seq), pad_id, np.int64)
+    mask = np.zeros((len(samples), seq), np.int64)
+    labels = np.full((len(samples), seq), -100, np.int64)
+    for i, s in enumerate(samples):
+        n = len(s.input_ids)
+        ids[i, :n], mask[i, :n] = s.input_ids, 1
+        labels[i, s.answer_start:n] = s.input_ids[s.answer_start:]
+    t = {k: torch.from_numpy(v).to(device) for k, v in (("input_ids", ids), ("attention_mask", mask))}
+    return {**t, "labels": torch.from_numpy(labels).to(device),
+            "pixel_values": torch.from_numpy(np.concatenate([s.pixel_values for s in samples])).to(device),
+            "image_grid_thw": torch.tensor([s.grid_thw for s in samples], device=device),
+            "mm_token_type_ids": (t["input_ids"] == image_pad_id).long(),
+            "box_start": torch.tensor([s.answer_start for s in samples], device=device),
+            "pointer": torch.tensor([s.pointer for s in samples], device=device)}
+
+
+def losses(model, head, batch: dict[str, Any], image_pad_id: int) -> dict[str, Any]:
+    """{"text": answer-token cross-entropy, "pointer": pointer cross-entropy (when `head`)}."""
+    import torch
+    import torch.nn.functional as F
+
+    inputs = {k: batch[k] for k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw",
+                                    "mm_token_type_ids")}
+    hidden = model.model(**inputs).last_hidden_state  # [B, S, H]
+    targets = batch["labels"][:, 1:]
+    where = targets != -100  # position p predicts token p + 1
+    logits = model.lm_head(hidden[:, :-1][where])
+    out = {"text": F.cross_entropy(logits.float(), targets[where])}
+    if head is not None:
+        rows = torch.arange(hidden.shape[0], device=hidden.device)
+        query = head["q"](hidden[rows, batch["box_start"]])  # [B, 64]
+        n_img = int((batch["input_ids"][0] == image_pad_id).sum())
+        keys = head["k"](hidden[batch["input_ids"] == image_pad_id].view(hidden.shape[0], n_img, -1))
+        scores = torch.einsum("bd,bnd->bn", query, keys) / 8.0
+        out["pointer"] = F.cross_entropy(scores.float(), batch["pointer"])
+    return out
+
+
+def lr_factor(step: int, progress: float, warmup_steps: int) -> float:
+    """Linear warm-up over `warmup_steps`, then cosine decay to 10% by the end of the run (progress 1)."""
+    warm = min(1.0, (step + 1) / max(1, warmup_steps))
+    return warm * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress))))
+
+
+# ---------------------------------------------------------------------------------- held-out eval
+def evaluate(model, encoder: SampleEncoder, samples: list[Sample]) -> dict[str, float]:
+    """Grammar-constrained greedy decoding (export.verify.torch_greedy, on a CPU copy of the model) on
+    held-out samples: parse rate, IoU > 0.5 share, mean IoU, distinct boxes, action exact-match share."""
+    from edge.inference.preprocess import rope_position_ids
+    from export.verify import GRAMMAR_MAX_TOKENS, Prompt, torch_greedy
+
+    cpu = copy.deepcopy(model).to("cpu").eval()
+    pad = encoder.token_ids["<|image_pad|>"]
+    parsed, hits, ious, boxes, actions = 0, 0, [], set(), 0
+    for s in samples:
+        ids = s.input_ids[:s.answer_start]
+        positions, delta = rope_position_ids(ids, pad, s.grid_thw, 2)
+        tokens = torch_greedy(cpu, Prompt(ids, s.pixel_values, s.grid_thw, positions, delta),
+                              GRAMMAR_MAX_TOKENS, encoder.grammar)
+        try:
+            out = encoder.grammar.parse(tokens)
+        except ValueError:
+            ious.append(0.0)
+            continue
+        parsed += 1
+        v = iou(out.bbox, s.box)
+        ious.append(v)
+        hits += v > 0.5
+        boxes.add(out.bbox)
+        actions += out.action == encoder.vocabulary.decode(encoder.vocabulary.encode(s.episode.truth_action))
+    n = max(1, len(samples))
+    return {"n": len(samples), "parse": parsed / n, "iou50": hits / n, "mean_iou": float(np.mean(ious)),
+            "distinct_boxes": len(boxes), "action_exact": actions / n}
+
+
+# ---------------------------------------------------------------------------------- files
+def _write_log(out: Path, log: dict[str, Any]) -> None:
+    tmp = out / (LOG_FILE + ".tmp")
+    tmp.write_text(json.dumps(log, indent=1) + "\n", encoding="utf-8")
+    tmp.replace(out / LOG_FILE)
+
+
+def plot_loss(out: Path, log: dict[str, Any]) -> Path | None:
+    """loss.png: training loss (and the pointer loss) by step; the held-out IoU > 0.5 on a second axis."""
+    entries = log["train"]
+    if not entries:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    steps = [e["step"] for e in entries]
+    ax.plot(steps, [e["text"] for e in entries], label="answer loss")
+    if any("pointer" in e for e in entries):
+        ax.plot(steps, [e.get("pointer", float("nan")) for e in entries], label="pointer loss")
+    ax.set_xlabel("step"), ax.set_ylabel("loss"), ax.set_yscale("log"), ax.grid(alpha=0.3)
+    if log["eval"]:
+        ax2 = ax.twinx()
+        ax2.plot([e["step"] for e in log["eval"]], [e["iou50"] for e in log["eval"]], "o-", color="C3",
+                 label="held-out IoU>0.5")
+        ax2.set_ylim(0, 1), ax2.set_ylabel("held-out share")
+        ax2.legend(loc="upper center")
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(out / PLOT_FILE)
+    plt.close(fig)
+    return out / PLOT_FILE
+
+
+def save(out: Path, model, tokenizer, preprocessor: Path, state: dict[str, Any]) -> None:
+    """The checkpoint (build-readable) and the resume state, each replaced whole."""
+    import torch
+
+    tmp = out / ".saving"
+    shutil.rmtree(tmp, ignore_errors=True)
+    model.save_pretrained(tmp)
+    tokenizer.save_pretrained(tmp)
+    if preprocessor != tmp / preprocessor.name:
+        shutil.copyfile(preprocessor, tmp / "preprocessor_config.json")
+    torch.save(state, tmp / STATE_FILE)
+    for f in tmp.iterdir():
+        f.replace(out / f.name)
+    tmp.rmdir()
+
+
+# ---------------------------------------------------------------------------------- the run
+def _start(cfg: TrainConfig, out: Path, resume: bool):
+    """(model, tokenizer, state or None): a fresh model, or the one in `out` when resuming."""
+    import torch
+    from transformers import AutoTokenizer, Qwen2_5_VLForConditionalGeneration
+
+    from export.tiny import make_checkpoint
+
+    has_state = (out / STATE_FILE).is_file()
+    if resume:
+        if not has_state:
+            raise TrainError(f"--resume: {out} holds no {STATE_FILE}; start without --resume")
+        tokenizer = AutoTokenizer.from_pretrained(out)
+        model = Qwen2_5_VLForConditionalGeneration.from_pretrained(out, dtype=torch.float32)
+        return model, tokenizer, torch.load(out / STATE_FILE, weights_only=False)
+    if out.exists() and any(out.iterdir()):
+        raise TrainError(f"{out} is not empty; pass --resume to continue that run, or choose a new --out")
+    init = make_checkpoint(out / ".init", size="tiny", seed=cfg.seed)  # tokenizer + preprocessor files
+    tokenizer = AutoTokenizer.from_pretrained(init)
+    model = build_model(cfg.size, tokenizer, cfg.seed)
+    shutil.move(init / "preprocessor_config.json", out / "preprocessor_config.json")
+    shutil.rmtree(init)
+    return model, tokenizer, None
+
+
+def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run (or continue) a training run; returns the log (also in `out/train-log.json`)."""
+    import torch
+
+    cfg.check()
+    out = Path(cfg.out)
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise TrainError("--device cuda: torch sees no CUDA device here; use --device cpu")
+    torch.set_num_threads(max(1, cfg.threads))
+    model, tokenizer, state = _start(cfg, out, resume)
+    out.mkdir(parents=True, exist_ok=True)
+    model.to(cfg.device).train()
+    encoder = SampleEncoder(tokenizer, tuple(cfg.image_size))
+    curriculum = Curriculum(default_settings(cfg.camera_spec))
+    hidden = model.config.text_config.hidden_size
+    head = pointer_head(hidden).to(cfg.device) if cfg.aux == "pointer" else None
+    params = list(model.parameters()) + (list(head.parameters()) if head is not None else [])
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.98))
+    log: dict[str, Any] = {"config": asdict(cfg), "train": [], "eval": []}
+    step, position, elapsed_before = 0, 0, 0.0
+    if state is not None:
+        opt.load_state_dict(state["optimizer"])
+        if head is not None and state.get("head") is not None:
+            head.load_state_dict(state["head"])
+        step, position, elapsed_before, log["train"], log["eval"] = (
+            state["step"], state["position"], state["elapsed_s"], state["train"], state["eval"])
+    stream = SampleStream(encoder, curriculum, seed=cfg.seed, position=position)
+    held_out = (eval_samples(encoder, curriculum.final, cfg.eval_count, seed=cfg.seed)
+                if cfg.eval_count else [])
+    pad_id, image_pad = int(tokenizer.pad_token_id), encoder.token_ids["<|image_pad|>"]
+    n_params = sum(p.numel() for p in model.parameters())
+    say(f"training {cfg.size} ({n_params / 1e6:.2f}M parameters) on {cfg.device}, batch {cfg.batch}, "
+        f"aux {cfg.aux}, from step {step} -> {out}")
+    t0 = time.monotonic()
+    last_eval = last_ckpt = t0
+    window: list[dict[str, float]] = []
+
+    def progress_now() -> float:
+        done = [step / cfg.steps] if cfg.steps else []
+        if cfg.minutes:
+            done.append((elapsed_before + time.monotonic() - t0) / (cfg.minutes * 60))
+        return max(done)
+
+    def checkpoint() -> None:
+        state = {"step": step, "position": stream.position, "optimizer": opt.state_dict(),
+                 "head": head.state_dict() if head is not None else None,
+                 "elapsed_s": elapsed_before + time.monotonic() - t0, "train": log["train"],
+                 "eval": log["eval"], "config": asdict(cfg)}
+        save(out, model, tokenizer, out / "preprocessor_config.json", state)
+        _write_log(out, log)
+        plot_loss(out, log)
+
+    def run_eval() -> None:
+        if not held_out:
+            return
+        result = {"step": step, "elapsed_s": round(elapsed_before + time.monotonic() - t0, 1),
+                  **evaluate(model, encoder, held_out)}
+        log["eval"].append(result)
+        say(f"eval at step {step}: parse {result['parse']:.0%}, IoU>0.5 {result['iou50']:.0%}, mean IoU "
+            f"{result['mean_iou']:.3f}, {result['distinct_boxes']} distinct boxes, action exact "
+            f"{result['action_exact']:.0%} ({result['n']} held-out episodes)")
+
+    while progress_now() < 1.0:
+        progress = progress_now()
+        for g in opt.param_groups:
+            g["lr"] = cfg.lr * lr_factor(step, progress, cfg.warmup_steps)
+        batch = collate(stream.batch(cfg.batch, progress), pad_id, image_pad, cfg.device)
+        parts = losses(model, head, batch, image_pad)
+        loss = parts["text"] + cfg.aux_weight * parts.get("pointer", 0.0)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        step += 1
+        window.append({k: float(v.detach()) for k, v in parts.items()})
+        if step % cfg.log_every == 0 or progress_now() >= 1.0:
+            spent = time.monotonic() - t0
+            entry = {"step": step, "samples": stream.position, "lr": opt.param_groups[0]["lr"],
+                     "elapsed_s": round(elapsed_before + spent, 1),
+                     "stage": curriculum.stage_at(progress),
+                     **{k: float(np.mean([w[k] for w in window])) for k in window[0]}}
+            log["train"].append(entry)
+            window = []
+            rate = (stream.position - position) / max(spent, 1e-9)
+            done = progress_now()
+            eta = (1.0 - done) * spent / max(done - _progress_at_start(state, cfg), 1e-9)
+            say(f"step {step}" + (f"/{cfg.steps}" if cfg.steps else "") + f" loss {entry['text']:.4f}"
+                + (f" pointer {entry['pointer']:.4f}" if "pointer" in entry else "")
+                + f" lr {entry['lr']:.2e} stage {entry['stage']} {rate:.1f} samples/s"
+                + f" ETA {format_seconds(eta)}")
+        now = time.monotonic()
+        if now - last_eval >= cfg.eval_s:
+            run_eval()
+            last_eval = time.monotonic()
+        if now - last_ckpt >= cfg.checkpoint_s:
+            checkpoint()
+            last_ckpt = time.monotonic()
+    run_eval()
+    checkpoint()
+    say(f"wrote {out} (step {step}, {stream.position} samples); log {out / LOG_FILE}, "
+        f"curve {out / PLOT_FILE}")
+    return log
+
+
+def _progress_at_start(state: dict[str, Any] | None, cfg: TrainConfig) -> float:
+    """The run's progress when this process started (0 for a fresh run)."""
+    if state is None:
+        return 0.0
+    done = [state["step"] / cfg.steps] if cfg.steps else []
+    if cfg.minutes:
+        done.append(state["elapsed_s"] / (cfg.minutes * 60))
+    return max(done)

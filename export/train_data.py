@@ -1,0 +1,231 @@
+"""Training samples for the reference EyeVLA: episodes of the TRAIN split -> model inputs and answers.
+
+A sample is what the runtime would feed the model, plus the answer it should write:
+- the frame the virtual camera renders at the episode's start pose, preprocessed exactly as the device
+  does (`edge.inference.preprocess.prepare_image`: Pillow-exact resize to the model input, patches);
+- the chat prompt's ids (`build_prompt_ids` with the bundle's template), image pads included;
+- the answer: `<|box_start|>(x1,y1),(x2,y2)<|box_end|>` in model-input pixels (the truth box, clipped to
+  the frame) + the action tokens `edge.actions` encodes for the truth action (`bbox_to_action` of the
+  truth box, the paper's pseudo-label) + end of turn. The text is tokenized by the checkpoint's own
+  tokenizer and checked by `edge.inference.grammar.OutputGrammar.parse`, so every target is one the
+  constrained decoder can write;
+- `pointer`: the merged image token that holds the clipped box's centre (for the pointer loss).
+
+`Curriculum` picks the episode settings by the share of the run done: one object first, then more
+(and so smaller on average), then partly visible targets. Eval-split episodes come from the same
+encoder (`SampleEncoder.sample`), so train and eval differ only in the split (disjoint scene seeds,
+`edge.sim.episodes.SPLIT_SCENE_SEEDS`). Torch-free.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from edge.actions import DEFAULT_VOCABULARY, ActionVocabulary
+from edge.inference.grammar import OutputGrammar, corner_separator_tokens
+from edge.inference.preprocess import ImageSettings, build_prompt_ids, prepare_image
+from edge.sim.episodes import Episode, EpisodeError, EpisodeSettings, make_episode
+
+DEFAULT_IMAGE_SIZE = (224, 168)  # model input (width, height): a 6x8 grid of 48 merged image tokens
+DEFAULT_CAMERA_SPEC = "sim:generate?flavour=appearance&scene_scale=0.5"
+SPECIAL_TOKENS = ("<|box_start|>", "<|box_end|>", "<|im_end|>", "<|image_pad|>", "<|vision_start|>",
+                  "<|vision_end|>", "<|im_start|>")
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One training (or held-out) example. `answer_start`: index in `input_ids` of the first answer
+    token (the loss covers input_ids[answer_start:]); `box`: the target box in model-input pixels."""
+
+    input_ids: np.ndarray  # int64 [seq]: prompt + answer
+    answer_start: int
+    pixel_values: np.ndarray  # float32 [n_patches, patch_dim]
+    grid_thw: tuple[int, int, int]
+    box: tuple[int, int, int, int]
+    pointer: int  # merged image token (row-major on the merged grid) holding the box centre
+    episode: Episode
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A curriculum stage: from `start` (share of the run, 0..1) on, episodes use these settings."""
+
+    start: float
+    n_objects: int
+    min_visible: float
+
+
+DEFAULT_STAGES = (Stage(0.0, 1, 1.0), Stage(0.15, 3, 1.0), Stage(0.4, 5, 0.8), Stage(0.65, 8, 0.3))
+
+
+class Curriculum:
+    """Episode settings by progress: `settings_at(progress)` gives the last stage whose start <= progress.
+
+    `base`: what every stage shares (camera, flavour, split ...); the stages set `n_objects` and
+    `min_visible`.
+    """
+
+    def __init__(self, base: EpisodeSettings, stages: Sequence[Stage] = DEFAULT_STAGES):
+        if not stages or stages[0].start != 0.0:
+            raise ValueError("a curriculum needs stages, the first starting at 0.0")
+        if any(b.start < a.start for a, b in itertools.pairwise(stages)):
+            raise ValueError(f"curriculum stages must start in order, got {[s.start for s in stages]}")
+        self.base = base
+        self.stages = tuple(stages)
+        self._settings = [dataclasses.replace(base, n_objects=s.n_objects, min_visible=s.min_visible)
+                          for s in self.stages]
+
+    def stage_at(self, progress: float) -> int:
+        """The index of the stage in force at `progress` (0..1)."""
+        return max(i for i, s in enumerate(self.stages) if s.start <= progress)
+
+    def settings_at(self, progress: float) -> EpisodeSettings:
+        return self._settings[self.stage_at(progress)]
+
+    @property
+    def final(self) -> EpisodeSettings:
+        """The last stage's settings: the task the held-out eval measures."""
+        return self._settings[-1]
+
+
+class SampleEncoder:
+    """Turns episodes into `Sample`s for one tokenizer (a `PreTrainedTokenizerFast`) and input size."""
+
+    def __init__(self, tokenizer, image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
+                 vocabulary: ActionVocabulary = DEFAULT_VOCABULARY):
+        self.tokenizer = tokenizer
+        self.vocabulary = vocabulary
+        self.image = ImageSettings(width=image_size[0], height=image_size[1])
+        self.width, self.height = image_size
+        vocab = tokenizer.get_vocab()
+        missing = [t for t in (*SPECIAL_TOKENS, *vocabulary.all_tokens) if t not in vocab]
+        if missing:
+            raise ValueError(f"the tokenizer lacks the tokens {missing[:5]}: build it with "
+                             f"export.tiny.build_tokenizer (Qwen's specials + the 43 action tokens)")
+        self.token_ids = {t: int(vocab[t]) for t in SPECIAL_TOKENS}
+        backend = tokenizer.backend_tokenizer
+        self.grammar = OutputGrammar(vocab, vocabulary, self.width, self.height,
+                                     corner_separator=corner_separator_tokens(
+                                         lambda text: backend.encode(text, add_special_tokens=False).tokens))
+        self._special = [t for t in SPECIAL_TOKENS if t != "<|image_pad|>"]
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        """The merged image token grid (rows, columns)."""
+        return self.height // self.image.factor, self.width // self.image.factor
+
+    def encode(self, text: str) -> list[int]:
+        """Token ids of `text` as the bundle's tokenizer.json writes them (special tokens kept)."""
+        return self.tokenizer.backend_tokenizer.encode(text, add_special_tokens=False).ids
+
+    def input_box(self, episode: Episode) -> tuple[int, int, int, int]:
+        """The truth box in whole model-input pixels, clipped to the image (x1 < x2, y1 < y2)."""
+        cam = episode.camera
+        sx, sy = self.width / cam.width_px, self.height / cam.height_px
+        x1, y1, x2, y2 = episode.truth_box
+        bx1 = min(max(round(x1 * sx), 0), self.width - 1)
+        by1 = min(max(round(y1 * sy), 0), self.height - 1)
+        bx2 = min(max(round(x2 * sx), bx1 + 1), self.width)
+        by2 = min(max(round(y2 * sy), by1 + 1), self.height)
+        return bx1, by1, bx2, by2
+
+    def answer_text(self, box: tuple[int, int, int, int], episode: Episode) -> str:
+        """The answer the grammar accepts: box, the truth action's tokens (edge.actions), end of turn."""
+        x1, y1, x2, y2 = box
+        action = "".join(self.vocabulary.encode(episode.truth_action))
+        return f"<|box_start|>({x1},{y1}),({x2},{y2})<|box_end|>{action}<|im_end|>"
+
+    def answer_ids(self, box: tuple[int, int, int, int], episode: Episode) -> list[int]:
+        """`answer_text` as token ids, checked against the output grammar (ValueError if it refuses)."""
+        ids = self.encode(self.answer_text(box, episode))
+        parsed = self.grammar.parse(ids)
+        if parsed.bbox != box or parsed.action != self.vocabulary.decode(list(parsed.action_tokens)):
+            raise ValueError(f"answer for {episode.to_dict()} does not read back: {parsed}")
+        return ids
+
+    def prompt_ids(self, instruction: str) -> np.ndarray:
+        """The chat prompt (default template, as the bundle's prompt.json), image pads included."""
+        n = self.grid[0] * self.grid[1]
+        return build_prompt_ids(self.encode, instruction, n, image_pad_id=self.token_ids["<|image_pad|>"],
+                                special_tokens=self._special)
+
+    def sample(self, episode: Episode) -> Sample:
+        """The `Sample` of one episode: its start frame rendered and preprocessed, prompt and answer."""
+        cam = episode.open_camera()
+        frame = cam.render(episode.start_pose)
+        prepared = prepare_image(frame, self.image)
+        box = self.input_box(episode)
+        prompt = self.prompt_ids(episode.instruction)
+        answer = self.answer_ids(box, episode)
+        cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+        f = self.image.factor
+        rows, cols = self.grid
+        pointer = min(int(cy // f), rows - 1) * cols + min(int(cx // f), cols - 1)
+        ids = np.concatenate([prompt, np.asarray(answer, np.int64)])
+        return Sample(ids, len(prompt), prepared.pixel_values, prepared.grid_thw, box, pointer, episode)
+
+
+class SampleStream:
+    """Train-split samples in a fixed order: sample `position` is episode `position` of run `seed`, with
+    the curriculum's settings at the progress it is drawn at. `position` is the data position a
+    checkpoint records (`--resume` continues from it)."""
+
+    def __init__(self, encoder: SampleEncoder, curriculum: Curriculum, seed: int = 0, position: int = 0):
+        if curriculum.base.split != "train":
+            raise ValueError(f"training samples must come from the train split, not "
+                             f"{curriculum.base.split!r}")
+        self.encoder, self.curriculum, self.seed, self.position = encoder, curriculum, seed, position
+
+    def batch(self, size: int, progress: float) -> list[Sample]:
+        """The next `size` samples (the position advances past them and any episode skipped)."""
+        settings = self.curriculum.settings_at(progress)
+        out = []
+        while len(out) < size:
+            episode = _episode_or_none(self.seed, self.position, settings)
+            self.position += 1
+            if episode is not None:
+                out.append(self.encoder.sample(episode))
+        return out
+
+
+def eval_samples(encoder: SampleEncoder, settings: EpisodeSettings, count: int,
+                 seed: int = 0) -> list[Sample]:
+    """`count` held-out samples: episodes 0..count-1 of the EVAL split with `settings`."""
+    held_out = dataclasses.replace(settings, split="eval")
+    out, index = [], 0
+    while len(out) < count:
+        episode = _episode_or_none(seed, index, held_out)
+        index += 1
+        if episode is not None:
+            out.append(encoder.sample(episode))
+    return out
+
+
+def _episode_or_none(seed: int, index: int, settings: EpisodeSettings) -> Episode | None:
+    """The episode, or None where its scene has no completable target under these settings (a
+    one-object scene whose object no start pose sees whole): skipped, deterministically."""
+    try:
+        return make_episode(seed, index, settings)
+    except EpisodeError:
+        return None
+
+
+def iou(a: Sequence[float], b: Sequence[float]) -> float:
+    """Intersection over union of two (x1, y1, x2, y2) boxes."""
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = iw * ih
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def default_settings(camera_spec: str = DEFAULT_CAMERA_SPEC, *,
+                     episodes_per_scene: int = 8) -> EpisodeSettings:
+    """The train split's base settings from a virtual-camera template (appearance scenes by default)."""
+    return EpisodeSettings.from_spec(camera_spec, split="train", episodes_per_scene=episodes_per_scene)
+

@@ -1,0 +1,196 @@
+"""`eyevla-export train`: samples from the train split, a loss that falls, resume, and a checkpoint that
+builds into a bundle the runtime decides on."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from edge.sim.episodes import SPLIT_SCENE_SEEDS
+
+pytest.importorskip("torch")
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    from export.tiny import build_tokenizer
+    from export.train_data import SampleEncoder
+
+    return SampleEncoder(build_tokenizer(), (224, 168))
+
+
+@pytest.fixture(scope="module")
+def curriculum():
+    from export.train_data import Curriculum, default_settings
+
+    return Curriculum(default_settings())
+
+
+def test_train_and_eval_samples_come_from_disjoint_splits(encoder, curriculum):
+    from export.train_data import SampleStream, eval_samples
+
+    train = SampleStream(encoder, curriculum, seed=0).batch(6, progress=0.9)
+    held_out = eval_samples(encoder, curriculum.final, 6, seed=0)
+    lo, hi = SPLIT_SCENE_SEEDS["train"]
+    assert all(s.episode.split == "train" and lo <= s.episode.scene_seed < hi for s in train)
+    lo, hi = SPLIT_SCENE_SEEDS["eval"]
+    assert all(s.episode.split == "eval" and lo <= s.episode.scene_seed < hi for s in held_out)
+    assert not {s.episode.scene_seed for s in train} & {s.episode.scene_seed for s in held_out}
+    with pytest.raises(ValueError, match="train split"):
+        SampleStream(encoder, type(curriculum)(dataclasses.replace(curriculum.base, split="eval")), seed=0)
+
+
+def test_answer_is_the_grammars_box_and_the_truth_action(encoder, curriculum):
+    from export.train_data import SampleStream
+
+    for s in SampleStream(encoder, curriculum, seed=3).batch(4, progress=0.0):
+        answer = s.input_ids[s.answer_start:].tolist()
+        out = encoder.grammar.parse(answer)  # what the constrained decoder accepts
+        assert out.bbox == s.box
+        assert out.action == encoder.vocabulary.decode(encoder.vocabulary.encode(s.episode.truth_action))
+        x1, y1, x2, y2 = s.box
+        assert 0 <= x1 < x2 <= 224 and 0 <= y1 < y2 <= 168
+        # The pointer names the merged token (28 px cells, 6 x 8) under the box centre.
+        assert s.pointer == int((y1 + y2) / 2 // 28) * 8 + int((x1 + x2) / 2 // 28)
+        assert s.episode.settings.n_objects == 1  # the curriculum's first stage
+        # The prompt is the runtime's: it ends where the assistant writes.
+        assert answer[0] == encoder.token_ids["<|box_start|>"]
+        assert s.input_ids[s.answer_start - 1] != encoder.token_ids["<|box_start|>"]
+
+
+def test_curriculum_goes_from_one_whole_object_to_many_partly_visible(curriculum):
+    first, last = curriculum.settings_at(0.0), curriculum.settings_at(1.0)
+    assert (first.n_objects, first.min_visible) == (1, 1.0)
+    assert last.n_objects > first.n_objects and last.min_visible < 1.0
+    assert first.flavour == "appearance" and first.split == "train"
+
+
+def test_loss_falls_on_a_fixed_batch(encoder, curriculum):
+    import torch
+
+    from export.train import build_model, collate, losses, pointer_head
+    from export.train_data import SampleStream
+
+    torch.manual_seed(0)
+    model = build_model("tiny", encoder.tokenizer, seed=0).train()
+    head = pointer_head(model.config.text_config.hidden_size)
+    pad = encoder.token_ids["<|image_pad|>"]
+    batch = collate(SampleStream(encoder, curriculum, seed=1).batch(4, 0.9),
+                    encoder.tokenizer.pad_token_id, pad, "cpu")
+    opt = torch.optim.AdamW([*model.parameters(), *head.parameters()], lr=3e-3)
+    history = []
+    for _ in range(40):
+        parts = losses(model, head, batch, pad)
+        loss = parts["text"] + parts["pointer"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append((float(parts["text"].detach()), float(parts["pointer"].detach())))
+    assert history[-1][0] < 0.5 * history[0][0], history
+    assert history[-1][1] < 0.5 * history[0][1], history
+
+
+class _Stop(Exception):
+    pass
+
+
+def _config(out, **kw):
+    from export.train import TrainConfig
+
+    base = dict(out=str(out), steps=4, size="tiny", batch=2, eval_count=0, log_every=1, warmup_steps=2,
+                checkpoint_s=0.0, eval_s=1e9)
+    return TrainConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """An uninterrupted 4-step tiny run (with a 2-episode held-out eval at the end)."""
+    from export.train import train
+
+    out = tmp_path_factory.mktemp("train") / "ckpt"
+    log = train(_config(out, eval_count=2), say=lambda _line: None)
+    return out, log
+
+
+def test_resume_continues_with_the_same_trajectory(tmp_path, trained):
+    from export.train import train
+
+    _, full = trained
+    out = tmp_path / "ckpt"
+
+    def stop_at_step_3(line: str) -> None:
+        if line.startswith("step 3/"):
+            raise _Stop  # killed after step 3's update, before its checkpoint: step 2's is on disk
+
+    with pytest.raises(_Stop):
+        train(_config(out, eval_count=2), say=stop_at_step_3)
+    state = json.loads((out / "train-log.json").read_text())
+    assert [e["step"] for e in state["train"]] == [1, 2]
+    lines: list[str] = []
+    resumed = train(_config(out, eval_count=2), resume=True, say=lines.append)
+    assert "from step 2" in lines[0]
+    assert [e["step"] for e in resumed["train"]] == [1, 2, 3, 4]
+    assert resumed["train"][-1]["samples"] == full["train"][-1]["samples"] == 8
+    np.testing.assert_allclose([e["text"] for e in resumed["train"]], [e["text"] for e in full["train"]],
+                               rtol=1e-5)
+    np.testing.assert_allclose([e["pointer"] for e in resumed["train"]],
+                               [e["pointer"] for e in full["train"]], rtol=1e-5)
+
+
+def test_run_writes_log_curve_and_eval(trained):
+    out, _ = trained
+    assert (out / "loss.png").stat().st_size > 1000
+    saved = json.loads((out / "train-log.json").read_text())
+    assert saved["eval"] and saved["eval"][-1]["step"] == 4 and saved["eval"][-1]["n"] == 2
+    assert 0.0 <= saved["eval"][-1]["parse"] <= 1.0 and "iou50" in saved["eval"][-1]
+    assert saved["config"]["size"] == "tiny" and len(saved["train"]) == 4
+
+
+@pytest.mark.slow
+def test_checkpoint_builds_into_a_bundle_the_runtime_decides_on(tmp_path, trained, encoder):
+    from edge.inference.runtime import Runtime
+    from edge.sim.episodes import EpisodeSettings, make_episode
+    from export.stream_export import build_bundle_streamed
+
+    out, _ = trained
+    bundle = build_bundle_streamed(out, tmp_path / "bundle", weights="fp32", image_size=(224, 168))
+    rt = Runtime.load(bundle, threads=1)
+    ep = make_episode(0, 0, EpisodeSettings(flavour="appearance"))
+    decision = rt.decide(ep.open_camera().render(ep.start_pose), ep.instruction)
+    assert decision.input_size == (224, 168)
+    assert decision.text.startswith("<|box_start|>(") and decision.text.endswith("<|im_end|>")
+
+
+def test_cli_refuses_a_used_directory_and_a_resume_without_state(tmp_path, trained):
+    from export.cli import main
+
+    out, _ = trained
+    used = CliRunner().invoke(main, ["train", "--out", str(out), "--steps", "1", "--size", "tiny"])
+    assert used.exit_code != 0 and "--resume" in used.output
+    res = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "new"), "--resume", "--steps", "1"])
+    assert res.exit_code != 0 and "start without --resume" in res.output
+    neither = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "n2"), "--size", "tiny"])
+    assert neither.exit_code != 0 and "--steps" in neither.output
+
+
+def test_appearance_scenes_give_each_label_its_own_colour_and_shape():
+    from edge.sim.scene import APPEARANCES, generate_scene
+
+    assert len(set(APPEARANCES.values())) == len(APPEARANCES)  # no two labels look alike
+    for seed in (1, 2):
+        scene = generate_scene(seed, n_objects=5, flavour="appearance")
+        for obj in scene.objects:
+            x1, y1, x2, y2 = (int(v) for v in obj.box_px)
+            w, h = x2 - x1, y2 - y1
+            if min(w, h) < 40:  # a tiny object is mostly outline and label
+                continue
+            core = scene.image[y1 + 2 * h // 5:y2 - 2 * h // 5, x1 + 2 * w // 5:x2 - 2 * w // 5]
+            core = core.reshape(-1, 3)
+            share = float(np.all(core == APPEARANCES[obj.label][0], axis=1).mean())
+            assert share > 0.3, (obj.label, share)  # the fill colour (the label's text covers some)
+    with pytest.raises(ValueError, match="flavour"):
+        generate_scene(1, flavour="plain")
