@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from edge.inference.bundle import quantize_rows_int8
 from export.onnx_writer import GraphWriter
 
 LINEAR_FORMATS = ("fp32", "int8", "nbits8", "nbits4")
@@ -35,16 +36,9 @@ def check_block_size(block_size: int) -> None:
 
 # ---------------------------------------------------------------------------- quantizers (numpy)
 def quantize_per_channel_int8(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """W [N, K] -> (q int8 [N, K], scale float32 [N]), symmetric: W ~ q * scale[:, None]."""
-    q = np.empty(w.shape, dtype=np.int8)
-    scale = np.empty(w.shape[0], dtype=np.float32)
-    for s in range(0, w.shape[0], ROWS):
-        rows = w[s:s + ROWS]
-        peak = np.abs(rows).max(axis=1)
-        sc = np.where(peak > 0, peak / 127.0, 1.0).astype(np.float32)
-        q[s:s + ROWS] = np.clip(np.rint(rows / sc[:, None]), -127, 127)
-        scale[s:s + ROWS] = sc
-    return q, scale
+    """W [N, K] -> (q int8 [N, K], scale float32 [N]), symmetric: W ~ q * scale[:, None] (the same
+    per-row rule as the bundle's lm_head, `ROWS` rows at a time)."""
+    return quantize_rows_int8(w, chunk_rows=ROWS)
 
 
 def quantize_blocks(w: np.ndarray, bits: int, block_size: int) -> tuple[np.ndarray, np.ndarray]:
