@@ -322,8 +322,9 @@ class Mount(abc.ABC):
              to_home_pose: bool = True) -> Pose:
         """Run the homing cycle for `axes` (all when None), then move those axes to `home_pose`
         (each clamped into its soft limits: the switches, where the cycle ends, lie outside them);
-        blocks until done. `timeout` (seconds) bounds both together; None gives the cycle
-        `homing_deadline(axes)` and the move its own derived deadline. Returns the pose.
+        blocks until done. `timeout` (seconds) bounds the cycle, and the move gets what is left of it
+        but never less than its own derived deadline; None gives the cycle `homing_deadline(axes)`
+        and the move its derived deadline. Returns the pose.
 
         to_home_pose=False stays where the cycle ended (at the switch's pull-off), outside the soft
         limits; only a caller that deliberately works at the switches wants that."""
@@ -341,7 +342,12 @@ class Mount(abc.ABC):
             self._home_axes(names, self.homing_deadline(names) if timeout is None else timeout)
             if to_home_pose:
                 inside = {a: self._limits.axis(a).clamp(self.home_pose.value(a)) for a in names}
-                left = None if timeout is None else max(timeout - (time.monotonic() - started), 1.0)
+                left = None
+                if timeout is not None:  # what is left of it, but never less than the move needs
+                    here = self.position()
+                    target = Pose(*(inside.get(a, here.value(a)) for a in AXES))
+                    needed = float(self.move_deadline(target, here))
+                    left = max(timeout - (time.monotonic() - started), needed)
                 self.move_to(**inside, timeout=left)
         return self.position()
 

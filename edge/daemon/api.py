@@ -273,7 +273,12 @@ class _Handler(BaseHTTPRequestHandler):
             self._drain(length)
             raise ApiError(f"body is {length} bytes; the limit is {limit}", code="too_large", http_status=413,
                            fix="send a smaller request (max_body_bytes)")
-        raw = self.rfile.read(length) if length else b""
+        try:
+            raw = self.rfile.read(length) if length else b""
+        except OSError:  # TimeoutError included: a client that stalls mid-body
+            self.close_connection = True  # the rest of that body must not be read as the next request
+            raise ApiError(f"the body's {length} bytes did not arrive in time", code="timeout",
+                           http_status=408, fix="send the whole body, as Content-Length says") from None
         if len(raw) < length:
             self.close_connection = True
             raise ApiError("the body ended before Content-Length bytes", code="bad_request", http_status=400,
@@ -330,6 +335,7 @@ class _Handler(BaseHTTPRequestHandler):
             if exc.http_status == 401:
                 headers = {"WWW-Authenticate": 'Bearer realm="eyevla-edge"'}
         except Exception as exc:  # never a traceback to the client; the log has it
+            self.close_connection = True  # whatever is left of this request on the socket is unknown
             log_event("api_crashed", level="error", path=path, error=repr(exc))
             err = ServiceError(f"internal error: {type(exc).__name__}: {exc}",
                                fix="see the daemon's log (journalctl -u eyevla-edge)")

@@ -23,6 +23,8 @@ class RequestHandlers:
     def _execute_move(self, job: Job, mount: Mount, relative: bool, pan: float | None,
                       tilt: float | None, zoom: float | None, clamp: bool) -> Any:
         """Send one move, fire an armed debug fault while it runs, wait for idle within the deadline."""
+        if self._stopped():  # a /v1/stop or a shutdown that landed before anything was sent
+            raise Aborted(f"request {job.id} was stopped before its move", fix="send the request again")
         if relative:
             result = mount.move_by(pan or 0.0, tilt or 0.0, zoom or 0.0, clamp=clamp, wait=False)
         else:

@@ -181,15 +181,21 @@ class Service(RequestHandlers):
         if self._current is not None and self._mount is not None:
             _quietly(self._mount.stop)
         self._drain(ShuttingDown("the daemon is shutting down", fix="retry when it is back"))
+        worker_busy = False
         if self._worker is not None:
-            self._queue.put(None)  # wake it; it sees _closing and exits
+            with contextlib.suppress(queue.Full):  # it polls _closing anyway; the sentinel only wakes it
+                self._queue.put_nowait(None)
             self._worker.join(timeout=self._current_budget_s() + 5)
+            worker_busy = self._worker.is_alive()
         # A request queued in the instant between the first drain and the worker's exit.
         self._drain(ShuttingDown("the daemon is shutting down", fix="retry when it is back"))
         park = self.config.park if park is None else park
         mount = self._mount
         if mount is not None:
-            if park:
+            if worker_busy:  # never drive the mount from two threads: stop it, don't park
+                log_event("park_skipped", level="warning", reason="the worker is still in a request")
+                _quietly(mount.stop)
+            elif park:
                 self._park(mount)
             _quietly(mount.close)
             log_event("mount_closed", port=mount.port)
@@ -199,7 +205,9 @@ class Service(RequestHandlers):
         home_pose (clamped into the limits), the known pose every look can start from."""
         pan, tilt, zoom = self.config.home_pose
         result = mount.move_to(pan, tilt, zoom, clamp=True, wait=False)
-        return mount.wait_idle(self._floored(result.deadline))
+        timeout = self._floored(result.deadline)
+        with self.vouching(timeout):  # a slow pan back from the switches is progress
+            return mount.wait_idle(timeout)
 
     def _park(self, mount: Mount) -> None:
         try:
@@ -345,8 +353,9 @@ class Service(RequestHandlers):
             self._serve(job)
 
     def _serve(self, job: Job) -> None:
-        self._current = job
+        # Clear first: a /v1/stop that arrives once the job is current must abort it, not be cleared.
         self._abort.clear()
+        self._current = job
         t0 = time.monotonic()
         try:
             if job.remaining_s() <= 0:

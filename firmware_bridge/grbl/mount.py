@@ -151,7 +151,14 @@ class GrblMount(SwitchProbe, SwitchRelease, GrblSession, GrblTiming, Mount):
                 port=url,
             ) from None
         keep_dtr_on_close(port)
-        mount = cls(GrblLink(port, url), limits, **opts)
+        link = GrblLink(port, url)
+        try:
+            mount = cls(link, limits, **opts)
+        except BaseException:  # a bad option: release the port (its lock) and the reader thread
+            link.close()
+            if owned is not None:
+                owned.close()
+            raise
         mount.simulator = simulator
         mount._owned_simulator = owned
         try:

@@ -89,9 +89,21 @@ class SwitchRelease:
         log.warning("%s: ALARM:8 with %s on its far limit switch: unlocking ($X) to back off it",
                     self.port, ", ".join(plan))  # fmt: skip
         self._command("$X")
-        with self._limits_off():
-            for axis, direction in plan.items():
-                self._jog_off(axis, direction)
+        try:
+            with self._limits_off():
+                for axis, direction in plan.items():
+                    self._jog_off(axis, direction)
+        except BaseException:
+            self._relock()
+            raise
+
+    def _relock(self) -> None:
+        """After `$X` and a failed back-off, Grbl is unlocked with a position no homing set, and a
+        later client would take Idle for homed: one more `$H` either homes (the switch let go after
+        all) or fails at once with ALARM:8 while the pin is pressed, and the alarm locks it again."""
+        self._homed = dict.fromkeys(AXES, False)
+        with contextlib.suppress(MountError):
+            self._command("$H", timeout=self.reply_timeout_s)
 
     def _homing_end(self, axis: str) -> int:
         """+1 when `axis` homes to machine 0 (Grbl's default), -1 when $23 inverts it."""
@@ -125,8 +137,8 @@ class SwitchRelease:
                     continue
                 log.warning("%s: setting $%d=%g temporarily (was %g) to back an axis off its limit "
                             "switch", self.port, number, value, old)  # fmt: skip
+                changed[number] = old  # first: a garbled `ok` may follow a setting already stored
                 self._command(format_setting(number, value))
-                changed[number] = old
                 self.settings[number] = value
             yield
         finally:

@@ -146,4 +146,5 @@ def test_settings_are_restored_when_backing_off_fails():
             mount.home(timeout=10)
         sim = mount.simulator
         assert (sim.settings[20], sim.settings[21]) == (1.0, 1.0)
-        assert sim.lines_received[-2:] == ["$21=1", "$20=1"]
+        assert sim.lines_received[-3:] == ["$21=1", "$20=1", "$H"]
+        assert sim.state == "Alarm"  # locked again: a later client must not take Idle for homed

@@ -134,3 +134,15 @@ def test_a_port_the_user_may_not_open_names_its_group_and_the_fix(sim, monkeypat
     expected = r"permission denied opening .*: it belongs to group '\w+'.*usermod -aG"
     with pytest.raises(ConnectionLost, match=expected):
         open_mount(sim.path, **FAST)
+
+
+def test_a_bad_option_releases_the_port_and_its_reader_thread(sim):
+    import threading
+
+    from firmware_bridge import MountConfigError
+
+    with pytest.raises(MountConfigError, match="retries"):
+        open_mount(sim.path, retries=0)
+    assert not [t for t in threading.enumerate() if t.name == f"grbl-reader {sim.path}" and t.is_alive()]
+    with open_mount(sim.path, **FAST):  # not left locked by the failed open
+        pass

@@ -503,6 +503,34 @@ def test_stop_and_home_with_no_body_and_no_content_length(daemon):
     assert status == 400 and "instruction" in payload["message"] and payload["fix"]
 
 
+def test_a_body_that_stalls_is_408_and_the_connection_closes(daemon, monkeypatch):
+    """A client that sends fewer bytes than Content-Length and stops: 408, and the socket is closed
+    (the rest of that body must never be parsed as the next request)."""
+    from edge.daemon import api
+
+    monkeypatch.setattr(api._Handler, "timeout", 0.5)
+    _, mount, _, client = daemon()
+    stops = mount.stops
+    stalled = b"POST /v1/stop HTTP/1.1\r\nHost: x\r\nContent-Length: 10\r\n\r\n{}"  # 2 of 10 bytes
+    status, payload = _raw_http(client.address, stalled)  # returns only once the daemon closes
+    assert status == 408 and payload["error"] == "timeout" and payload["fix"]
+    assert mount.stops == stops  # a request whose body never came is not acted on
+
+
+def test_a_stop_that_lands_before_the_move_is_sent_aborts_it_without_motion(daemon):
+    """The stop came after the job was taken but before its move line: nothing may move."""
+    from edge.daemon.errors import Aborted
+    from edge.daemon.job import Job
+
+    svc, mount, _, _ = daemon()
+    moves = len(mount.moves)
+    job = Job("move", {}, time.monotonic() + 5)
+    svc._abort.set()  # as stop_motion() does
+    with pytest.raises(Aborted, match="stopped before its move"):
+        svc._execute_move(job, mount, False, 10.0, None, None, clamp=False)
+    assert len(mount.moves) == moves and not job.moved
+
+
 BAD = [("POST", "/v1/look", b'{"instruction": "x", "execute": "yes"}'),
        ("POST", "/v1/move", b'{}'), ("POST", "/v1/move", b'{"pan_deg": "left"}'),
        ("POST", "/v1/move", b'{"pan_deg": 1, "deadline_s": -1}'), ("POST", "/v1/home", b'{"axes": ["roll"]}'),
