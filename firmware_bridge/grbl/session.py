@@ -10,6 +10,7 @@ import logging
 import queue
 import time
 
+from firmware_bridge.deadlines import DEADLINE_FACTOR, DEADLINE_SLACK_S
 from firmware_bridge.errors import (
     ConnectionLost,
     FirmwareAlarm,
@@ -311,13 +312,24 @@ class GrblSession:
         self._target = None
         self._reset_when_stopped(when)
 
+    def _stopping_time_s(self) -> float:
+        """How long a feed hold may take to stand still: the slowest deceleration from full rate of
+        any axis ($11x mm/min over $12x mm/s^2), with the deadline margin (a reset before then would
+        be a reset in motion: ALARM:3, the position lost)."""
+        worst = 0.0
+        for i in range(len(AXES)):
+            rate, accel = self.settings.get(110 + i, 0.0), self.settings.get(120 + i, 0.0)
+            if rate > 0 and accel > 0:
+                worst = max(worst, rate / 60.0 / accel)
+        return DEADLINE_FACTOR * worst + DEADLINE_SLACK_S
+
     def _reset_when_stopped(self, why: str) -> StatusReport:
         """Wait for a completed hold (or Idle/Alarm), then soft-reset and re-read the status.
 
         Idle counts only when two reports in a row say so: Grbl answers a `?` sent with a `!`
         before it acts on the `!`. A hold that does not complete in time is reset anyway (the
         position is then lost: ALARM:3, un-homed) and reported."""
-        deadline = time.monotonic() + self.reply_timeout_s
+        deadline = time.monotonic() + max(self.reply_timeout_s, self._stopping_time_s())
         idle_seen = False
         while True:
             report = self._read_status()
@@ -329,7 +341,8 @@ class GrblSession:
             if time.monotonic() > deadline:
                 self._reset_and_wait()
                 raise MountTimeout(
-                    f"{self.port} did not come to a stop within {self.reply_timeout_s:g} s during {why} "
+                    f"{self.port} did not come to a stop within the longest deceleration its settings "
+                    f"allow ({max(self.reply_timeout_s, self._stopping_time_s()):.1f} s) during {why} "
                     f"(state {report.state}): reset it, which lost the position; home again",
                     port=self.port,
                 )

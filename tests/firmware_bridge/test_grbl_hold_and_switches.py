@@ -73,6 +73,20 @@ def test_stop_mid_move_then_stop_again_leaves_idle_with_no_queued_move(homed):
     assert homed.move_by(pan=1, timeout=5).pose.pan_deg == pytest.approx(stopped_at + 1)
 
 
+def test_a_stop_waits_for_a_slow_deceleration_instead_of_resetting_in_motion(homed):
+    """An axis that needs longer than the reply timeout to decelerate (here 2 s at 20 deg/s and
+    10 deg/s^2, against reply_timeout_s = 1) must still come to a hold before the reset, so the
+    position and the homing survive the stop."""
+    homed.write_setting(110, 1200.0)
+    homed.write_setting(120, 10.0)
+    homed.move_to(pan=-150, wait=False)
+    assert homed.simulator.wait_until(lambda s: s._speed > 15.0, timeout=5)  # near full rate
+    homed.stop()
+    status = homed.status()
+    assert status.detail == "Idle" and status.all_homed  # no ALARM:3 on the way
+    assert settled(homed.simulator)
+
+
 def test_connect_clears_a_hold_another_program_left_and_keeps_the_position():
     with GrblSimulator(fast=True) as sim:
         first = GrblMount.open(sim.path, simulator=sim, **FAST)
