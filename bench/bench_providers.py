@@ -27,14 +27,8 @@ def episode_frames(count: int, size: tuple[int, int]) -> list[tuple[object, str]
     from edge.sim.episodes import EpisodeSettings, make_episodes
 
     settings = EpisodeSettings.from_spec(f"sim:generate?w={size[0]}&h={size[1]}&hfov=58")
-    out = []
-    for ep in make_episodes(seed=0, count=count, settings=settings):
-        cam = ep.open_camera()
-        try:
-            out.append((cam.read_latest().image, ep.instruction))
-        finally:
-            cam.close()
-    return out
+    episodes = make_episodes(seed=0, count=count, settings=settings)
+    return [(ep.start_frame(), ep.instruction) for ep in episodes]
 
 
 def measure(bundle: str, providers: str, threads: int, frames, reps: int) -> dict:

@@ -45,14 +45,8 @@ def eval_frames(count: int) -> list[tuple[np.ndarray, str]]:
     from edge.sim.episodes import EpisodeSettings, make_episodes
 
     settings = EpisodeSettings.from_spec(f"sim:generate?w={FRAME_SIZE[0]}&h={FRAME_SIZE[1]}&hfov=58")
-    out = []
-    for ep in make_episodes(seed=0, count=count, settings=settings):
-        cam = ep.open_camera()
-        try:
-            out.append((cam.read_latest().image, ep.instruction))
-        finally:
-            cam.close()
-    return out
+    episodes = make_episodes(seed=0, count=count, settings=settings)
+    return [(ep.start_frame(), ep.instruction) for ep in episodes]
 
 
 def measure(bundle: str, vision: str | None, providers: list, threads: int, frames, reps: int) -> dict:

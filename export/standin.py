@@ -157,14 +157,18 @@ def write_standin(out_dir: str | Path, size: str = "7b", seed: int = 0, *, text:
     """Write a random bf16 Qwen2.5-VL checkpoint of `size` (STANDIN_SIZES) to the new `out_dir`.
 
     `text`/`vision` override the size's settings (e.g. fewer layers). Returns the directory."""
-    from export.tiny import QWEN_IMAGE_MEAN, QWEN_IMAGE_STD, QWEN_MAX_PIXELS, QWEN_MIN_PIXELS, build_tokenizer
+    from export.tiny import (
+        QWEN_IMAGE_MEAN,
+        QWEN_IMAGE_STD,
+        QWEN_MAX_PIXELS,
+        QWEN_MIN_PIXELS,
+        build_tokenizer,
+        new_checkpoint_dir,
+    )
 
     if size not in STANDIN_SIZES:
         raise ValueError(f"unknown stand-in size {size!r}; expected one of {sorted(STANDIN_SIZES)}")
-    out = Path(out_dir)
-    if out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out} exists and is not empty; choose a new directory")
-    out.mkdir(parents=True, exist_ok=True)
+    out = new_checkpoint_dir(out_dir)
     say = progress or (lambda _msg: None)
     base_text, base_vision = STANDIN_SIZES[size]
     tokenizer = build_tokenizer()

@@ -124,6 +124,15 @@ def _config(size: str, tokenizer):
                             vision_end_token_id=ids["<|vision_end|>"])
 
 
+def new_checkpoint_dir(out_dir: str | Path) -> Path:
+    """Create `out_dir` for a checkpoint; refuse one that holds anything already."""
+    out = Path(out_dir)
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out} exists and is not empty; choose a new directory")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
 def make_checkpoint(out_dir: str | Path, size: str = "tiny", seed: int = 0) -> Path:
     """Write a random-weight EyeVLA-shaped Qwen2.5-VL checkpoint to `out_dir` (created; must be empty).
 
@@ -134,10 +143,7 @@ def make_checkpoint(out_dir: str | Path, size: str = "tiny", seed: int = 0) -> P
 
     if size not in SIZES:
         raise ValueError(f"unknown checkpoint size {size!r}; expected one of {SIZES}")
-    out = Path(out_dir)
-    if out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out} exists and is not empty; choose a new directory")
-    out.mkdir(parents=True, exist_ok=True)
+    out = new_checkpoint_dir(out_dir)
 
     tokenizer = build_tokenizer()
     config = _config(size, tokenizer)

@@ -156,9 +156,7 @@ class SampleEncoder:
 
     def sample(self, episode: Episode) -> Sample:
         """The `Sample` of one episode: its start frame rendered and preprocessed, prompt and answer."""
-        cam = episode.open_camera()
-        frame = cam.render(episode.start_pose)
-        prepared = prepare_image(frame, self.image)
+        prepared = prepare_image(episode.start_frame(), self.image)
         box = self.input_box(episode)
         prompt = self.prompt_ids(episode.instruction)
         answer = self.answer_ids(box, episode)

@@ -51,14 +51,8 @@ def calibration_frames(preprocess: Any, count: int = 16, seed: int = 0,
         raise VisionQuantError(f"count = {count}: calibration needs at least 1 frame (16 is a good start)")
     w, h = frame_size or (preprocess.width, preprocess.height)
     settings = EpisodeSettings.from_spec(f"sim:generate?w={w}&h={h}&hfov=58", split="train")
-    out = []
-    for ep in make_episodes(seed=seed, count=count, settings=settings):
-        cam = ep.open_camera()
-        try:
-            out.append(prepare_image(cam.read_latest().image, preprocess).pixel_values)
-        finally:
-            cam.close()
-    return out
+    return [prepare_image(ep.start_frame(), preprocess).pixel_values
+            for ep in make_episodes(seed=seed, count=count, settings=settings)]
 
 
 class _Frames:

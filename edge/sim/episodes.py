@@ -159,6 +159,14 @@ class Episode:
         """The virtual camera that renders this episode's scene with the truth camera."""
         return _scene_camera(self.scene_seed, self.settings, pose_source)
 
+    def start_frame(self) -> np.ndarray:
+        """The BGR frame the camera sees at the start pose: what a look on this episode decides on."""
+        cam = self.open_camera()
+        try:
+            return cam.render(self.start_pose)
+        finally:
+            cam.close()
+
     def truth_box_at(self, pose: Any) -> BBox | None:
         """The target's box in the frame seen at `pose` (unclipped), None when behind the camera."""
         return self.open_camera().targets(pose)[self.label]
