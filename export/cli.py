@@ -51,21 +51,24 @@ def tiny(out: str, size: str, seed: int) -> None:
 
 
 WEIGHT_FORMATS = ("int8", "nbits8", "nbits4", "fp32")
+BUILD_TARGETS = ("cpu", "cuda", "openvino", "tensorrt")  # stream_export.TARGETS; tensorrt: refused
 TRACED_WEIGHTS = ("int8", "nbits8", "fp32")  # what export/quantize.py can do after a torch.onnx trace
 
 
-def resolve_weights(weights: str | None, quantize: str | None, int8_method: str | None) -> str:
+def resolve_weights(weights: str | None, quantize: str | None, int8_method: str | None,
+                    default: str = "int8") -> str:
     """The decoder's weight format from `--weights`, or from the older `--quantize`/`--int8-method`.
 
-    --quantize fp32 -> fp32; --quantize int8 -> int8 (or nbits8 with --int8-method nbits8); the
-    default is int8. --quantize int8 goes with any quantized --weights; a contradiction is refused,
+    --quantize fp32 -> fp32; --quantize int8 -> int8 (or nbits8 with --int8-method nbits8); with none
+    of the three, `default` (the target's: int8 for cpu/openvino, nbits8 for cuda).
+    --quantize int8 goes with any quantized --weights; a contradiction is refused,
     naming both options.
     """
     if quantize == "fp32" and int8_method is not None:
         raise click.UsageError(f"--int8-method {int8_method} means nothing with --quantize fp32; drop one")
     implied = "fp32" if quantize == "fp32" else ("nbits8" if int8_method == "nbits8" else "int8")
     if weights is None:
-        return implied
+        return default if quantize is None and int8_method is None else implied
     if quantize is not None and (quantize == "fp32") != (weights == "fp32"):
         raise click.UsageError(f"--weights {weights} contradicts --quantize {quantize}; pass only --weights")
     if int8_method is not None and implied != weights:
@@ -79,7 +82,7 @@ def resolve_weights(weights: str | None, quantize: str | None, int8_method: str 
 @click.option("--out", required=True, type=click.Path(), help="Bundle directory to create.")
 @click.option("--weights", type=click.Choice(WEIGHT_FORMATS), default=None,
               help="Decoder linear layers: int8 (dynamic, MatMulInteger), nbits8/nbits4 (MatMulNBits 8/4-bit "
-                   "in blocks of --block-size) or fp32  [default: int8]")
+                   "in blocks of --block-size) or fp32  [default: the target's: int8; nbits8 for cuda]")
 @click.option("--embed", type=click.Choice(["int4", "int8", "fp32"]), default=None,
               help="Embedding table [default: int4 for nbits4, int8 for int8/nbits8, fp32 for fp32; the "
                    "traced exporters: int8 or fp32 as the decoder].")
@@ -100,24 +103,39 @@ def resolve_weights(weights: str | None, quantize: str | None, int8_method: str 
               help="auto = streamed: embed/decoder written node by node from the safetensors, memory "
                    "independent of the model size (7B in < 8 GiB). torchscript/dynamo: the whole model "
                    "loaded in fp32 and traced with torch.onnx.export (kept for comparison; ~100 GiB for 7B).")
+@click.option("--vision", "vision_format", type=click.Choice(["fp32", "int8"]), default="fp32",
+              show_default=True, help="int8: the vision graph statically quantized on 16 train-split frames "
+                                      "(faster on CPU; docs/reference-model.md gives its cost in accuracy).")
+@click.option("--target", type=click.Choice(BUILD_TARGETS), default="cpu", show_default=True,
+              help="The provider the bundle is for (docs/bundle.md, Targets): cpu and openvino take every "
+                   "--weights; cuda takes nbits8 (default), nbits4 or fp32 and --vision fp32; tensorrt is "
+                   "refused with what it needs. Recorded in the manifest; the runtime checks it.")
 @click.option("--force", is_flag=True, help="Replace an existing bundle at --out.")
 @click.option("--threads", type=int, default=1, show_default=True, help="torch threads for the export.")
 def build(model_dir: str, out: str, weights: str | None, embed: str | None, block_size: int | None,
           quantize: str | None, int8_method: str | None, image_size: str, opset: int, actions: str | None,
-          exporter: str, force: bool, threads: int) -> None:
+          exporter: str, vision_format: str, target: str, force: bool, threads: int) -> None:
     """Export a checkpoint to a bundle: vision/embed/decoder ONNX, lm_head, tokenizer, settings, manifest."""
     require_build_side("build")
     from export.onnx_export import ExportError, build_bundle, parse_image_size
-    from export.stream_export import build_bundle_streamed
+    from export.stream_export import TARGETS, build_bundle_streamed, resolve_target
 
-    fmt_name = resolve_weights(weights, quantize, int8_method)
+    fmt_name = resolve_weights(weights, quantize, int8_method,
+                               TARGETS[target].weights[0] if target in TARGETS else "int8")
+    try:
+        resolve_target(target, fmt_name, embed, vision_format)
+    except ExportError as exc:
+        raise click.UsageError(str(exc)) from exc
     traced = exporter in ("torchscript", "dynamo")
+    if traced and target != "cpu":
+        raise click.UsageError(f"--target {target} needs the streamed exporter (it checks each graph "
+                               f"against the target's kernels); drop --exporter {exporter}")
     if traced and fmt_name not in TRACED_WEIGHTS:
         raise click.UsageError(f"--exporter {exporter} writes {'/'.join(TRACED_WEIGHTS)} weights, not "
                                f"{fmt_name}; use --exporter streamed (the default) for {fmt_name}")
-    if traced and (embed is not None or block_size is not None):
-        raise click.UsageError(f"--embed and --block-size need the streamed exporter; drop them or "
-                               f"use --exporter streamed (the default), not {exporter}")
+    if traced and (embed is not None or block_size is not None or vision_format != "fp32"):
+        raise click.UsageError(f"--embed, --block-size and --vision int8 need the streamed exporter; drop "
+                               f"them or use --exporter streamed (the default), not {exporter}")
     try:
         size = parse_image_size(image_size)
         _threads(threads)
@@ -128,7 +146,7 @@ def build(model_dir: str, out: str, weights: str | None, embed: str | None, bloc
         else:
             build_bundle_streamed(model_dir, out, weights=fmt_name, embed=embed, block_size=block_size or 32,
                                   image_size=size, opset=opset, force=force, actions=actions,
-                                  progress=click.echo)
+                                  vision=vision_format, target=target, progress=click.echo)
     except (ExportError, ValueError, OSError) as exc:
         raise click.ClickException(str(exc)) from exc
 
@@ -228,9 +246,14 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
               help="tiny: the test checkpoint's shape; reference: ~3M parameters (vision 4x128, LM 4x192).")
 @click.option("--batch", type=click.IntRange(1), default=16, show_default=True)
 @click.option("--lr", type=float, default=1e-3, show_default=True, help="AdamW peak learning rate.")
-@click.option("--aux", type=click.Choice(["pointer", "none"]), default="pointer", show_default=True,
-              help="pointer: also train a head at <|box_start|> to pick the image token of the target's "
-                   "centre; none: the answer loss alone (the control).")
+@click.option("--aux", type=click.Choice(["dense", "pointer", "none"]), default="dense", show_default=True,
+              help="dense: supervise the LM's retrieval of the target (token classes, positions and "
+                   "boxes, one attention head on the target, the retrieved box); pointer: a side head at "
+                   "<|box_start|> picks the target's centre token; none: the answer loss alone.")
+@click.option("--aux-layer", type=int, default=None,
+              help="dense: the LM layer whose retrieval is supervised  [default: the middle one]")
+@click.option("--digit-weight", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
+              help="Weight of the digit tokens (box coordinates) in the answer loss.")
 @click.option("--eval-count", type=click.IntRange(0), default=50, show_default=True,
               help="Held-out eval-split episodes per evaluation (0: none).")
 @click.option("--eval-minutes", type=float, default=5.0, show_default=True, help="Minutes between evals.")
@@ -238,15 +261,15 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
               help="Minutes between checkpoints.")
 @click.option("--threads", type=int, default=1, show_default=True, help="torch CPU threads.")
 def train_command(out: str, steps: int | None, minutes: float | None, device: str, resume: bool, seed: int,
-                  size: str, batch: int, lr: float, aux: str, eval_count: int, eval_minutes: float,
-                  checkpoint_minutes: float, threads: int) -> None:
+                  size: str, batch: int, lr: float, aux: str, aux_layer: int | None, digit_weight: float,
+                  eval_count: int, eval_minutes: float, checkpoint_minutes: float, threads: int) -> None:
     """Train a small EyeVLA (Qwen2.5-VL architecture) from scratch on virtual-camera episodes."""
     require_build_side("train")
     from export.train import TrainConfig, TrainError, train
 
     cfg = TrainConfig(out=out, steps=steps, minutes=minutes, device=device, seed=seed, size=size, batch=batch,
-                      lr=lr, aux=aux, eval_count=eval_count, eval_s=eval_minutes * 60,
-                      checkpoint_s=checkpoint_minutes * 60, threads=threads)
+                      lr=lr, aux=aux, aux_layer=aux_layer, digit_weight=digit_weight, eval_count=eval_count,
+                      eval_s=eval_minutes * 60, checkpoint_s=checkpoint_minutes * 60, threads=threads)
     try:
         train(cfg, resume=resume, say=click.echo)
     except (TrainError, ValueError, OSError) as exc:

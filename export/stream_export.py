@@ -19,6 +19,7 @@ import json
 import shutil
 import tempfile
 import time
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from types import SimpleNamespace
@@ -33,11 +34,90 @@ from export.progress import Meter
 from export.safetensors_stream import CheckpointFormatError, SafetensorsReader
 from export.weights import DEFAULT_BLOCK, EMBED_FORMATS, LINEAR_FORMATS, check_block_size
 
+VISION_FORMATS = ("fp32", "int8")
 DEFAULT_EMBED = {"fp32": "fp32", "int8": "int8", "nbits8": "int8", "nbits4": "int4"}
 LM_ROWS = 4096
 
 
-def quantization_record(weights: str, embed: str, block_size: int, lm_head: dict) -> dict[str, Any]:
+@dataclass(frozen=True)
+class Target:
+    """What one bundle target's provider runs natively: weight formats (the first is the default),
+    embedding tables and vision graphs, and why the others are refused (one line each)."""
+
+    weights: tuple[str, ...]
+    embeds: tuple[str, ...] = EMBED_FORMATS
+    visions: tuple[str, ...] = VISION_FORMATS
+    refused: dict[str, str] = field(default_factory=dict)
+
+
+def _vision_int8(why: str) -> str:
+    return (f"the static int8 vision graph's linear layers are com.microsoft QGemm ({why}), so they would "
+            f"run on the CPU; use --vision fp32")
+
+
+TARGETS = {
+    # CPU EP: every format has an MLAS kernel; int8 (DynamicQuantizeLinear + MatMulInteger, fused to
+    # DynamicQuantizeMatMul) stays the default, as before targets.
+    "cpu": Target(("int8", "nbits8", "nbits4", "fp32")),
+    # OpenVINO EP (data_ops.cc): DynamicQuantizeLinear, MatMulInteger and MatMulNBits all convert.
+    "openvino": Target(("int8", "nbits8", "nbits4", "fp32"), visions=("fp32",),
+                       refused={"vision int8": _vision_int8("not in the OpenVINO EP's op list")}),
+    # CUDA EP: MatMulNBits has 4-bit and (onnxruntime >= 1.22) 8-bit kernels; DynamicQuantizeLinear has
+    # none (CUDA's MatMulInteger takes int8 x int8, DynamicQuantizeLinear gives uint8). nbits8 is the
+    # default: on the reference model it agrees with fp32 as often as int8 does, nbits4 in ~60% of
+    # decisions (docs/bundle.md, Targets); nbits4 is for models whose weight bytes bound the step.
+    "cuda": Target(("nbits8", "nbits4", "fp32"), visions=("fp32",), refused={
+        "weights int8": "the CUDA EP has no DynamicQuantizeLinear kernel (its MatMulInteger takes "
+                        "int8 x int8; the dynamic int8 weights feed it uint8), so every linear layer "
+                        "would run on the CPU; use --weights nbits8 (the default for cuda) or nbits4 "
+                        "(MatMulNBits, CUDA kernels)",
+        "vision int8": _vision_int8("and its patch Conv QLinearConv: the CUDA EP has neither")}),
+}
+TENSORRT_REFUSAL = (
+    "--target tensorrt is not built yet: TensorRT's ONNX parser has no MatMulNBits, MatMulInteger or "
+    "DynamicQuantizeLinear (every quantized --weights of these writers), the fp32 graph it could parse "
+    "holds 4x the weight bytes, and the runtime passes no shape profiles for the decoder's dynamic "
+    "inputs (TensorRT would rebuild its engine at each new past length). It needs weight-only int4 as "
+    "DequantizeLinear (opset 21, blocked) + MatMul, fp16 activations, and min/opt/max profiles in the "
+    "manifest. Use --target cuda and --providers tensorrt,cuda: the TensorRT EP takes the subgraphs it "
+    "can, the CUDA EP the rest")
+
+
+def resolve_target(target: str, weights: str | None, embed: str | None, vision: str) -> tuple[str, str]:
+    """(weights, embed) for `target`, defaults filled in; ExportError, one line naming the option and
+    why, for a format the target's provider does not run natively (docs/bundle.md, "Targets")."""
+    if target == "tensorrt":
+        raise ExportError(TENSORRT_REFUSAL)
+    if target not in TARGETS:
+        raise ExportError(f"target {target!r} is not one of {', '.join([*TARGETS, 'tensorrt'])}")
+    t = TARGETS[target]
+    weights = weights or t.weights[0]
+    embed = embed or DEFAULT_EMBED.get(weights, "fp32")
+    for kind, value, allowed in (("weights", weights, t.weights), ("embed", embed, t.embeds),
+                                 ("vision", vision, t.visions)):
+        if value not in allowed:
+            why = t.refused.get(f"{kind} {value}", f"it takes {'/'.join(allowed)}")
+            raise ExportError(f"--target {target} does not take --{kind} {value}: {why}")
+    return weights, embed
+
+
+def check_target_ops(directory: Path, target: str) -> None:
+    """ExportError naming the graph and the op types when a written graph of a `target` bundle holds
+    an op its provider has no kernel for (the kept lists of edge.inference.providers.TARGET_OPS)."""
+    from edge.inference.providers import TARGET_OPS, onnx_op_types, unsupported_ops
+
+    if target not in TARGET_OPS:
+        return
+    for name in (fmt.VISION, fmt.EMBED, fmt.DECODER):
+        bad = unsupported_ops(onnx_op_types(directory / name), target)
+        if bad:
+            ops = ", ".join(f"{n} {op}" for op, n in sorted(bad.items()))
+            raise ExportError(f"{name} of the {target} bundle has ops its provider cannot run ({ops}); "
+                              f"this is a writer bug: report it with the command line")
+
+
+def quantization_record(weights: str, embed: str, block_size: int, lm_head: dict,
+                        vision: Any = "fp32") -> dict[str, Any]:
     """The manifest's `quantization` block: `mode` (lm_head fp32/int8) plus the weight formats."""
     decoder: Any = "fp32"
     if weights == "int8":
@@ -51,7 +131,7 @@ def quantization_record(weights: str, embed: str, block_size: int, lm_head: dict
         "bits": 8 if embed == "int8" else 4,
         "scales": "per row" if embed == "int8" else f"per block of {block_size}"}
     return {"mode": "fp32" if weights == "fp32" else "int8", "weight_format": weights, "embed_format": embed,
-            "decoder": decoder, "embed": embed_rec, "vision": "fp32", "lm_head": lm_head}
+            "decoder": decoder, "embed": embed_rec, "vision": vision, "lm_head": lm_head}
 
 
 def write_lm_head_streamed(ck: SafetensorsReader, name: str, directory: Path, mode: str,
@@ -116,15 +196,22 @@ def _eos_ids(model_dir: Path, config: dict[str, Any]) -> tuple[int, ...]:
     return tuple(int(e) for e in (eos if isinstance(eos, list) else [eos]) if e is not None)
 
 
-def build_bundle_streamed(model_dir: str | Path, out_dir: str | Path, *, weights: str = "nbits4",
+def build_bundle_streamed(model_dir: str | Path, out_dir: str | Path, *, weights: str | None = "nbits4",
                           embed: str | None = None, block_size: int = DEFAULT_BLOCK,
                           image_size: tuple[int, int] = (448, 336), opset: int = 17, force: bool = False,
-                          actions: str | Path | None = None, progress=None) -> Path:
+                          actions: str | Path | None = None, vision: str = "fp32", target: str = "cpu",
+                          progress=None) -> Path:
     """Export `model_dir` (safetensors) to a bundle at `out_dir` without loading the language model.
 
-    weights: the decoder's linear layers (export/weights.py LINEAR_FORMATS); embed: the table's format
-    (default: int4 for nbits4, int8 for int8/nbits8, fp32 for fp32); lm_head is int8 per row unless
-    weights is fp32. Returns `out_dir`; each stage reports its time and the bundle's stage sizes."""
+    vision: "fp32" (traced), or "int8": then statically quantized (export.vision_quant, calibrated on
+    16 train-split frames of the reference camera; the faster CPU option of bench/bench_vision.py).
+
+    target: the provider family the bundle is for (TARGETS; recorded as the manifest's "target"): it
+    limits the formats to those its provider runs natively, and each written graph is checked against
+    the target's kept kernel list. weights: the decoder's linear layers (export/weights.py
+    LINEAR_FORMATS; None = the target's default); embed: the table's format (default: int4 for nbits4,
+    int8 for int8/nbits8, fp32 for fp32); lm_head is int8 per row unless weights is fp32.
+    Returns `out_dir`; each stage reports its time and the bundle's stage sizes."""
     from edge.actions import ActionVocabulary
     from export.onnx_export import (
         _checkpoint_vocabulary,
@@ -137,11 +224,13 @@ def build_bundle_streamed(model_dir: str | Path, out_dir: str | Path, *, weights
     )
 
     say = progress or (lambda _msg: None)
-    embed = embed or DEFAULT_EMBED.get(weights, "fp32")
-    if weights not in LINEAR_FORMATS:
+    if vision not in VISION_FORMATS:
+        raise ExportError(f"vision format {vision!r} is not one of {VISION_FORMATS}")
+    if weights is not None and weights not in LINEAR_FORMATS:
         raise ExportError(f"weight format {weights!r} is not one of {LINEAR_FORMATS}")
-    if embed not in EMBED_FORMATS:
+    if embed is not None and embed not in EMBED_FORMATS:
         raise ExportError(f"embedding format {embed!r} is not one of {EMBED_FORMATS}")
+    weights, embed = resolve_target(target, weights, embed, vision)
     try:
         check_block_size(block_size)
     except ValueError as exc:
@@ -168,13 +257,14 @@ def build_bundle_streamed(model_dir: str | Path, out_dir: str | Path, *, weights
     t0 = time.perf_counter()
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     stages: dict[str, float] = {}
+    n_stages = 6 if vision == "int8" else 5
     try:
         def stage(label: str, fn):
             t = time.perf_counter()
-            say(f"[{len(stages) + 1}/5] {label} ...")
+            say(f"[{len(stages) + 1}/{n_stages}] {label} ...")
             result = fn()
             stages[label] = round(time.perf_counter() - t, 2)
-            say(f"[{len(stages)}/5] {label}: {stages[label]:.1f} s")
+            say(f"[{len(stages)}/{n_stages}] {label}: {stages[label]:.1f} s")
             return result
 
         stage(f"embed.onnx ({embed})",
@@ -184,21 +274,36 @@ def build_bundle_streamed(model_dir: str | Path, out_dir: str | Path, *, weights
         lm_mode = "fp32" if weights == "fp32" else "int8"
         lm = stage(f"lm_head ({lm_mode})",
                    lambda: write_lm_head_streamed(ck, "lm_head.weight", tmp, lm_mode, progress=say))
-        vision = stage("vision.onnx (fp32, traced)",
+        vision_graph = stage("vision.onnx (fp32, traced)",
                        lambda: export_vision_streamed(root, ck, settings, tmp / fmt.VISION, opset,
                                                               progress=say))
-        graphs = {fmt.VISION: vision}
+        graphs = {fmt.VISION: vision_graph}
+        vision_rec: Any = "fp32"
+        if vision == "int8":
+            vision_rec = stage("vision.onnx (int8, static)", lambda: _quantize_vision(tmp, settings))
         gc.collect()
+        check_target_ops(tmp, target)
         graphs.update(_text_graph_records(s))
         stage("settings + manifest", lambda: _write_settings(
             tmp, root, tokenizer, vocabulary, settings, ids, config, lm, graphs, opset,
-            quantization_record(weights, embed, block_size, lm), _versions(), stages))
+            quantization_record(weights, embed, block_size, lm, vision_rec), _versions(), stages, target))
         _publish(tmp, out, force)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     say(f"bundle ready: {out} ({time.perf_counter() - t0:.1f} s)")
     return out
+
+
+def _quantize_vision(tmp: Path, settings) -> dict[str, Any]:
+    """vision.onnx in `tmp` replaced by its static int8 copy; returns the manifest record."""
+    from export.vision_quant import calibration_frames, quantize_vision_static
+
+    fp32 = tmp / "vision.fp32.onnx"
+    (tmp / fmt.VISION).replace(fp32)
+    record = quantize_vision_static(fp32, tmp / fmt.VISION, calibration_frames(settings, 16))
+    fp32.unlink()
+    return record
 
 
 def _text_graph_records(s: dict[str, Any]) -> dict[str, Any]:
@@ -216,7 +321,7 @@ def _text_graph_records(s: dict[str, Any]) -> dict[str, Any]:
 
 
 def _write_settings(tmp: Path, root: Path, tokenizer, vocabulary, settings, ids, config, lm, graphs, opset,
-                    quant, versions, stages) -> None:
+                    quant, versions, stages, target: str = "cpu") -> None:
     s = text_shape(config)
     shutil.copyfile(root / fmt.TOKENIZER, tmp / fmt.TOKENIZER)
     vocabulary.save(tmp / fmt.ACTIONS)
@@ -229,6 +334,7 @@ def _write_settings(tmp: Path, root: Path, tokenizer, vocabulary, settings, ids,
     fmt.write_manifest(tmp, {
         "model_id": root.resolve().name,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "target": target,
         "quantization": quant,
         "versions": versions,
         "image": {**settings.to_dict(), "grid_thw": list(settings.grid_thw),

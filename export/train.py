@@ -3,13 +3,14 @@
 The model is `Qwen2_5_VLForConditionalGeneration` with `export.tiny`'s tokenizer (Qwen's specials + the
 43 action tokens) and config builder (`--size tiny`, or `reference`: the notes' prototype-B shape,
 ~3M parameters). Samples come from `export.train_data` (train split, curriculum); the loss is the
-answer tokens' cross-entropy, plus, with `aux="pointer"`, a pointer loss: at `<|box_start|>` a small
-head scores every merged image token against the hidden state there and is trained to pick the token
-holding the target's centre (REFERENCE-MODEL-NOTES.md: supervise the language model's choice).
+answer tokens' cross-entropy, plus an auxiliary loss (`export.train_aux`): `dense` (the default)
+supervises the LM's own retrieval of the target (image-token classes, grid positions and boxes, one
+attention head's mass on the target, the retrieved box), `pointer` a side head's pick of the target's
+centre token at `<|box_start|>` (REFERENCE-MODEL-NOTES.md: supervise the language model's choice).
 
 `--out` is the checkpoint directory itself, exactly what `eyevla-export build` reads (config,
 safetensors, tokenizer, preprocessor_config.json), written every `checkpoint_s` and at the end, with
-`train-state.pt` (optimizer, step, data position, pointer head) for `--resume`, `train-log.json` and
+`train-state.pt` (optimizer, step, data position, auxiliary heads) for `--resume`, `train-log.json` and
 `loss.png`. A held-out eval (eval-split episodes, grammar-constrained greedy decoding with
 `export.verify.torch_greedy`) runs every `eval_s` and at the end.
 """
@@ -28,7 +29,9 @@ from typing import Any
 
 import numpy as np
 
+from edge.sim.scene import LABELS
 from export.progress import format_seconds
+from export.train_aux import AUX_LOSSES, LayerTap, aux_heads, dense_losses, pointer_loss, retrieval_layer
 from export.train_data import (
     DEFAULT_CAMERA_SPEC,
     DEFAULT_IMAGE_SIZE,
@@ -42,7 +45,6 @@ from export.train_data import (
 )
 
 SIZES = ("tiny", "reference")
-AUX_LOSSES = ("none", "pointer")
 STATE_FILE = "train-state.pt"
 LOG_FILE = "train-log.json"
 PLOT_FILE = "loss.png"
@@ -72,8 +74,10 @@ class TrainConfig:
     lr: float = 1e-3
     warmup_steps: int = 50
     weight_decay: float = 0.01
-    aux: str = "pointer"
+    aux: str = "dense"
     aux_weight: float = 1.0
+    aux_layer: int | None = None  # dense: the supervised LM layer k (None: the middle one)
+    digit_weight: float = 1.0  # the answer loss's weight on digit tokens (the box coordinates)
     eval_count: int = 50
     eval_s: float = 300.0
     checkpoint_s: float = 300.0
@@ -119,15 +123,8 @@ def build_model(size: str, tokenizer, seed: int):
     return model
 
 
-def pointer_head(hidden: int):
-    """The pointer loss's head: query (at <|box_start|>) and key (image tokens) projections."""
-    import torch
-
-    return torch.nn.ModuleDict({"q": torch.nn.Linear(hidden, 64), "k": torch.nn.Linear(hidden, 64)})
-
-
 def collate(samples: list[Sample], pad_id: int, image_pad_id: int, device: str) -> dict[str, Any]:
-    """A right-padded batch: model inputs, answer targets (-100 elsewhere), pointer targets."""
+    """A right-padded batch: model inputs, answer targets (-100 elsewhere), the auxiliary targets."""
     import torch
 
     seq = max(len(s.input_ids) for s in samples)
@@ -139,17 +136,26 @@ def collate(samples: list[Sample], pad_id: int, image_pad_id: int, device: str) 
         ids[i, :n], mask[i, :n] = s.input_ids, 1
         labels[i, s.answer_start:n] = s.input_ids[s.answer_start:]
     t = {k: torch.from_numpy(v).to(device) for k, v in (("input_ids", ids), ("attention_mask", mask))}
+    queries = np.zeros_like(labels, bool)
+    queries[:, :-1] = labels[:, 1:] != -100  # position p predicts answer token p + 1
     return {**t, "labels": torch.from_numpy(labels).to(device),
             "pixel_values": torch.from_numpy(np.concatenate([s.pixel_values for s in samples])).to(device),
             "image_grid_thw": torch.tensor([s.grid_thw for s in samples], device=device),
             "mm_token_type_ids": (t["input_ids"] == image_pad_id).long(),
             "box_start": torch.tensor([s.answer_start for s in samples], device=device),
-            "pointer": torch.tensor([s.pointer for s in samples], device=device)}
+            "pointer": torch.tensor([s.pointer for s in samples], device=device),
+            "answer_queries": torch.from_numpy(queries).to(device),
+            "token_labels": torch.from_numpy(np.stack([s.token_labels for s in samples])).to(device),
+            "token_boxes": torch.from_numpy(np.stack([s.token_boxes for s in samples])).to(device),
+            "target_label": torch.tensor([s.target_label for s in samples], device=device),
+            "target_box": torch.from_numpy(np.stack([s.token_boxes[s.pointer] for s in samples])).to(device)}
 
 
-def losses(model, head, batch: dict[str, Any], image_pad_id: int) -> dict[str, Any]:
-    """{"text": answer-token cross-entropy, "pointer": pointer cross-entropy (when `head`)}."""
-    import torch
+def losses(model, heads, batch: dict[str, Any], image_pad_id: int, aux: str,
+           tap: LayerTap | None = None, token_weights=None) -> dict[str, Any]:
+    """{"text": answer-token cross-entropy, + the parts of the `aux` loss (export.train_aux)}; `tap`
+    (dense only) is the `LayerTap` hooked into `model`; `token_weights` [vocab] weighs the answer
+    tokens by their target (a weighted mean)."""
     import torch.nn.functional as F
 
     inputs = {k: batch[k] for k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw",
@@ -158,14 +164,12 @@ def losses(model, head, batch: dict[str, Any], image_pad_id: int) -> dict[str, A
     targets = batch["labels"][:, 1:]
     where = targets != -100  # position p predicts token p + 1
     logits = model.lm_head(hidden[:, :-1][where])
-    out = {"text": F.cross_entropy(logits.float(), targets[where])}
-    if head is not None:
-        rows = torch.arange(hidden.shape[0], device=hidden.device)
-        query = head["q"](hidden[rows, batch["box_start"]])  # [B, 64]
-        n_img = int((batch["input_ids"][0] == image_pad_id).sum())
-        keys = head["k"](hidden[batch["input_ids"] == image_pad_id].view(hidden.shape[0], n_img, -1))
-        scores = torch.einsum("bd,bnd->bn", query, keys) / 8.0
-        out["pointer"] = F.cross_entropy(scores.float(), batch["pointer"])
+    out = {"text": F.cross_entropy(logits.float(), targets[where], weight=token_weights)}
+    image_mask = batch["input_ids"] == image_pad_id
+    if aux == "pointer":
+        out["pointer"] = pointer_loss(heads, hidden, batch, image_mask)
+    elif aux == "dense":
+        out.update(dense_losses(heads, tap.seen, batch, image_mask))
     return out
 
 
@@ -213,8 +217,11 @@ def _write_log(out: Path, log: dict[str, Any]) -> None:
     tmp.replace(out / LOG_FILE)
 
 
+_NOT_LOSSES = ("step", "samples", "lr", "elapsed_s", "stage", "text")
+
+
 def plot_loss(out: Path, log: dict[str, Any]) -> Path | None:
-    """loss.png: training loss (and the pointer loss) by step; the held-out IoU > 0.5 on a second axis."""
+    """loss.png: training loss (and the auxiliary parts) by step; the held-out IoU > 0.5 on a second axis."""
     entries = log["train"]
     if not entries:
         return None
@@ -226,8 +233,8 @@ def plot_loss(out: Path, log: dict[str, Any]) -> Path | None:
     fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
     steps = [e["step"] for e in entries]
     ax.plot(steps, [e["text"] for e in entries], label="answer loss")
-    if any("pointer" in e for e in entries):
-        ax.plot(steps, [e.get("pointer", float("nan")) for e in entries], label="pointer loss")
+    for part in [k for k in entries[-1] if k not in _NOT_LOSSES]:
+        ax.plot(steps, [e.get(part, float("nan")) for e in entries], label=f"{part} loss", lw=0.8)
     ax.set_xlabel("step"), ax.set_ylabel("loss"), ax.set_yscale("log"), ax.grid(alpha=0.3)
     if log["eval"]:
         ax2 = ax.twinx()
@@ -298,7 +305,17 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     encoder = SampleEncoder(tokenizer, tuple(cfg.image_size))
     curriculum = Curriculum(default_settings(cfg.camera_spec))
     hidden = model.config.text_config.hidden_size
-    head = pointer_head(hidden).to(cfg.device) if cfg.aux == "pointer" else None
+    head = aux_heads(cfg.aux, hidden, len(LABELS), encoder.grid)
+    tap = None
+    if head is not None:
+        head.to(cfg.device)
+    if cfg.aux == "dense":
+        layers = model.config.text_config.num_hidden_layers
+        k = retrieval_layer(layers) if cfg.aux_layer is None else cfg.aux_layer
+        if not 0 < k < layers:
+            raise TrainError(f"--aux-layer {k} must lie in 1..{layers - 1} (the LM has {layers} layers)")
+        tap = LayerTap(model, k)
+        tap.first(model)
     params = list(model.parameters()) + (list(head.parameters()) if head is not None else [])
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.98))
     log: dict[str, Any] = {"config": asdict(cfg), "train": [], "eval": []}
@@ -313,6 +330,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     held_out = (eval_samples(encoder, curriculum.final, cfg.eval_count, seed=cfg.seed)
                 if cfg.eval_count else [])
     pad_id, image_pad = int(tokenizer.pad_token_id), encoder.token_ids["<|image_pad|>"]
+    weights = None
+    if cfg.digit_weight != 1.0:
+        weights = torch.ones(model.config.text_config.vocab_size, device=cfg.device)
+        weights[encoder.encode("0123456789")] = cfg.digit_weight
     n_params = sum(p.numel() for p in model.parameters())
     say(f"training {cfg.size} ({n_params / 1e6:.2f}M parameters) on {cfg.device}, batch {cfg.batch}, "
         f"aux {cfg.aux}, from step {step} -> {out}")
@@ -350,8 +371,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
         for g in opt.param_groups:
             g["lr"] = cfg.lr * lr_factor(step, progress, cfg.warmup_steps)
         batch = collate(stream.batch(cfg.batch, progress), pad_id, image_pad, cfg.device)
-        parts = losses(model, head, batch, image_pad)
-        loss = parts["text"] + cfg.aux_weight * parts.get("pointer", 0.0)
+        parts = losses(model, head, batch, image_pad, cfg.aux, tap, weights)
+        loss = parts["text"] + cfg.aux_weight * sum(v for k, v in parts.items() if k != "text")
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
@@ -370,7 +391,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
             done = progress_now()
             eta = (1.0 - done) * spent / max(done - _progress_at_start(state, cfg), 1e-9)
             say(f"step {step}" + (f"/{cfg.steps}" if cfg.steps else "") + f" loss {entry['text']:.4f}"
-                + (f" pointer {entry['pointer']:.4f}" if "pointer" in entry else "")
+                + "".join(f" {k} {entry[k]:.3f}" for k in parts if k != "text")
                 + f" lr {entry['lr']:.2e} stage {entry['stage']} {rate:.1f} samples/s"
                 + f" ETA {format_seconds(eta)}")
         now = time.monotonic()
@@ -381,6 +402,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
             checkpoint()
             last_ckpt = time.monotonic()
     run_eval()
+    if tap is not None:
+        tap.remove()
     checkpoint()
     say(f"wrote {out} (step {step}, {stream.position} samples); log {out / LOG_FILE}, "
         f"curve {out / PLOT_FILE}")

@@ -9,7 +9,10 @@ A sample is what the runtime would feed the model, plus the answer it should wri
   truth box, the paper's pseudo-label) + end of turn. The text is tokenized by the checkpoint's own
   tokenizer and checked by `edge.inference.grammar.OutputGrammar.parse`, so every target is one the
   constrained decoder can write;
-- `pointer`: the merged image token that holds the clipped box's centre (for the pointer loss).
+- `pointer`: the merged image token that holds the clipped box's centre (for the pointer loss);
+- the dense targets of every merged image token (for `export.train_aux`'s dense loss): which object
+  covers it (`token_labels`, 0 = background, else 1 + the label's index in `edge.sim.scene.LABELS`) and
+  that object's clipped box over the input size (`token_boxes`, 0..1).
 
 `Curriculum` picks the episode settings by the share of the run done: one object first, then more
 (and so smaller on average), then partly visible targets. Eval-split episodes come from the same
@@ -29,10 +32,12 @@ import numpy as np
 from edge.actions import DEFAULT_VOCABULARY, ActionVocabulary
 from edge.inference.grammar import OutputGrammar, corner_separator_tokens
 from edge.inference.preprocess import ImageSettings, build_prompt_ids, prepare_image
+from edge.inference.reference import REFERENCE_CAMERA_SPEC
 from edge.sim.episodes import Episode, EpisodeError, EpisodeSettings, make_episode
+from edge.sim.scene import LABELS
 
 DEFAULT_IMAGE_SIZE = (224, 168)  # model input (width, height): a 6x8 grid of 48 merged image tokens
-DEFAULT_CAMERA_SPEC = "sim:generate?flavour=appearance&scene_scale=0.5"
+DEFAULT_CAMERA_SPEC = REFERENCE_CAMERA_SPEC  # the reference model's camera: appearance scenes, half scale
 SPECIAL_TOKENS = ("<|box_start|>", "<|box_end|>", "<|im_end|>", "<|image_pad|>", "<|vision_start|>",
                   "<|vision_end|>", "<|im_start|>")
 
@@ -49,6 +54,13 @@ class Sample:
     box: tuple[int, int, int, int]
     pointer: int  # merged image token (row-major on the merged grid) holding the box centre
     episode: Episode
+    token_labels: np.ndarray  # int64 [n_tokens]: 0 background, 1 + LABELS index of the covering object
+    token_boxes: np.ndarray  # float32 [n_tokens, 4]: that object's clipped box / input size (0 if none)
+
+    @property
+    def target_label(self) -> int:
+        """The target's class in `token_labels`."""
+        return 1 + LABELS.index(self.episode.label)
 
 
 @dataclass(frozen=True)
@@ -123,11 +135,13 @@ class SampleEncoder:
         """Token ids of `text` as the bundle's tokenizer.json writes them (special tokens kept)."""
         return self.tokenizer.backend_tokenizer.encode(text, add_special_tokens=False).ids
 
-    def input_box(self, episode: Episode) -> tuple[int, int, int, int]:
-        """The truth box in whole model-input pixels, clipped to the image (x1 < x2, y1 < y2)."""
+    def input_box(self, episode: Episode, frame_box: Sequence[float] | None = None
+                  ) -> tuple[int, int, int, int]:
+        """The truth box (or `frame_box`, in start-frame pixels) in whole model-input pixels, clipped to
+        the image (x1 < x2, y1 < y2)."""
         cam = episode.camera
         sx, sy = self.width / cam.width_px, self.height / cam.height_px
-        x1, y1, x2, y2 = episode.truth_box
+        x1, y1, x2, y2 = episode.truth_box if frame_box is None else frame_box
         bx1 = min(max(round(x1 * sx), 0), self.width - 1)
         by1 = min(max(round(y1 * sy), 0), self.height - 1)
         bx2 = min(max(round(x2 * sx), bx1 + 1), self.width)
@@ -156,16 +170,55 @@ class SampleEncoder:
 
     def sample(self, episode: Episode) -> Sample:
         """The `Sample` of one episode: its start frame rendered and preprocessed, prompt and answer."""
-        prepared = prepare_image(episode.start_frame(), self.image)
+        cam = episode.open_camera()  # one scene for the frame and the dense targets
+        try:
+            prepared = prepare_image(_resize_like_runtime(cam.render(episode.start_pose), self.width,
+                                                          self.height), self.image, color="rgb")
+            found = cam.targets(episode.start_pose)
+            frame_size = (cam.camera_model.width_px, cam.camera_model.height_px)
+        finally:
+            cam.close()
         box = self.input_box(episode)
         prompt = self.prompt_ids(episode.instruction)
         answer = self.answer_ids(box, episode)
+        pointer = self._token_at(box)
+        labels, boxes = self.dense_targets(episode, found, frame_size, box, pointer)
+        ids = np.concatenate([prompt, np.asarray(answer, np.int64)])
+        return Sample(ids, len(prompt), prepared.pixel_values, prepared.grid_thw, box, pointer, episode,
+                      labels, boxes)
+
+    def _token_at(self, box: Sequence[float]) -> int:
+        """The merged token (row-major) under the centre of `box` (model-input pixels)."""
         cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
         f = self.image.factor
         rows, cols = self.grid
-        pointer = min(int(cy // f), rows - 1) * cols + min(int(cx // f), cols - 1)
-        ids = np.concatenate([prompt, np.asarray(answer, np.int64)])
-        return Sample(ids, len(prompt), prepared.pixel_values, prepared.grid_thw, box, pointer, episode)
+        return min(int(cy // f), rows - 1) * cols + min(int(cx // f), cols - 1)
+
+    def dense_targets(self, episode: Episode, found: dict[str, Sequence[float] | None],
+                      frame_size: tuple[int, int], target_box: tuple[int, int, int, int],
+                      pointer: int) -> tuple[np.ndarray, np.ndarray]:
+        """(token_labels, token_boxes): each merged token takes the object whose clipped box covers its
+        centre (the one drawn last where several do), or the object whose centre it holds; the target
+        wins its own tokens, so the pointer token is always the target's. `found`: every object's box in
+        the start frame (`VirtualPTZCamera.targets`), `frame_size` that frame's (width, height)."""
+        rows, cols = self.grid
+        f = self.image.factor
+        labels = np.zeros(rows * cols, np.int64)
+        boxes = np.zeros((rows * cols, 4), np.float32)
+        centres_x = (np.arange(cols) + 0.5) * f
+        centres_y = (np.arange(rows) + 0.5) * f
+        scale = np.array([self.width, self.height, self.width, self.height], np.float32)
+        objects = [(label, self.input_box(episode, b)) for label, b in found.items()
+                   if b is not None and label != episode.label and _overlaps(b, frame_size)]
+        objects.append((episode.label, target_box))
+        for label, (x1, y1, x2, y2) in objects:
+            inside = ((centres_y[:, None] >= y1) & (centres_y[:, None] < y2)
+                      & (centres_x[None, :] >= x1) & (centres_x[None, :] < x2)).reshape(-1)
+            inside[self._token_at((x1, y1, x2, y2))] = True
+            labels[inside] = 1 + LABELS.index(label)
+            boxes[inside] = np.array([x1, y1, x2, y2], np.float32) / scale
+        assert labels[pointer] == 1 + LABELS.index(episode.label)
+        return labels, boxes
 
 
 class SampleStream:
@@ -211,6 +264,21 @@ def _episode_or_none(seed: int, index: int, settings: EpisodeSettings) -> Episod
         return make_episode(seed, index, settings)
     except EpisodeError:
         return None
+
+
+def _resize_like_runtime(frame_bgr: np.ndarray, width: int, height: int) -> np.ndarray:
+    """The model-input RGB image the runtime makes of a BGR frame, by Pillow itself: the runtime's
+    `resize_bicubic_like_pil` is bit-exact with `PIL.Image.resize(BICUBIC)` (tests/edge/inference check
+    it) and Pillow is 3-8x faster, a quarter of a training step's time on these 640x480 frames."""
+    from PIL import Image
+
+    rgb = np.ascontiguousarray(frame_bgr[..., ::-1])
+    return np.asarray(Image.fromarray(rgb).resize((width, height), Image.BICUBIC))
+
+
+def _overlaps(box: Sequence[float], frame_size: tuple[int, int]) -> bool:
+    """Whether a start-frame box reaches into a frame of `frame_size` (width, height) at all."""
+    return box[2] > 0 and box[3] > 0 and box[0] < frame_size[0] and box[1] < frame_size[1]
 
 
 def iou(a: Sequence[float], b: Sequence[float]) -> float:

@@ -392,7 +392,7 @@ def _device_decoder(bundle_dir, threads: int):
         from edge.inference.runtime import Runtime
     except ImportError:
         return None
-    return Runtime.load(bundle_dir, threads=threads)
+    return Runtime.load(bundle_dir, threads=threads, providers="cpu")  # any target: verify runs on the CPU
 
 
 def _parse_or_none(grammar, ids: list[int]):

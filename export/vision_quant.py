@@ -39,18 +39,23 @@ class VisionQuantError(ValueError):
 
 
 def calibration_frames(preprocess: Any, count: int = 16, seed: int = 0,
-                       frame_size: tuple[int, int] | None = None) -> list[np.ndarray]:
+                       frame_size: tuple[int, int] | None = None,
+                       camera_spec: str | None = None) -> list[np.ndarray]:
     """`count` vision inputs (float32 [n_patches, patch_dim]) from train-split episodes.
 
     `preprocess`: the bundle's `PreprocessSettings` (or an `ImageSettings` with width/height);
-    `frame_size`: the rendered camera frame (width, height), default the model input size."""
+    `frame_size`: the rendered camera frame (width, height), default the model input size;
+    `camera_spec`: the episodes' camera template, default the reference model's
+    (`edge.inference.reference.REFERENCE_CAMERA_SPEC`: appearance scenes)."""
     from edge.inference.preprocess import prepare_image
+    from edge.inference.reference import REFERENCE_CAMERA_SPEC
     from edge.sim.episodes import EpisodeSettings, make_episodes
 
     if count < 1:
         raise VisionQuantError(f"count = {count}: calibration needs at least 1 frame (16 is a good start)")
     w, h = frame_size or (preprocess.width, preprocess.height)
-    settings = EpisodeSettings.from_spec(f"sim:generate?w={w}&h={h}&hfov=58", split="train")
+    settings = EpisodeSettings.from_spec(f"{camera_spec or REFERENCE_CAMERA_SPEC}&w={w}&h={h}&hfov=58",
+                                         split="train")
     return [prepare_image(ep.start_frame(), preprocess).pixel_values
             for ep in make_episodes(seed=seed, count=count, settings=settings)]
 

@@ -71,6 +71,16 @@ def test_the_device_install_has_no_torch_and_decides(device_venv, tiny_bundle_in
     assert "pip install 'eyevla-edge[export]'" in done.stderr
 
 
+def test_the_device_install_runs_the_shipped_reference_model(device_venv, image, tmp_path):
+    """The reference bundle is package data: `infer` and `demo` run on it with no --bundle."""
+    got = _infer(device_venv, Path("reference"), image)
+    assert len(got["bbox"]) == 4 and set(got["action"]) == {"pan_deg", "tilt_deg", "zoom_units"}
+    done = _run([str(device_venv / "bin" / "eyevla-edge"), "demo", "-n", "1", "--out", str(tmp_path / "d")],
+                cwd=tmp_path)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "reference EyeVLA" in done.stdout and (tmp_path / "d" / "look1-before.jpg").is_file()
+
+
 def test_the_readme_swap_to_onnxruntime_openvino(device_venv, tiny_bundle_int8, image):
     py = str(device_venv / "bin" / "python")
     before = _infer(device_venv, tiny_bundle_int8, image)

@@ -1,5 +1,6 @@
-"""`eyevla-edge demo`: with nothing connected, the mock firmware, a virtual camera, the demo model and
-the daemon, a few looks through the API, each printed and drawn on its saved frames.
+"""`eyevla-edge demo`: with nothing connected, the mock firmware, a virtual camera, the shipped reference
+model (edge.inference.reference) and the daemon, a few looks through the API, each printed and drawn on
+its saved frames.
 
 Nothing heavy is imported at module level: `eyevla-edge --help` stays fast.
 """
@@ -18,85 +19,44 @@ from edge.cli.run import _box, assemble, describe_look
 
 DEMO_INSTRUCTIONS = ("What is the brand of the {label}?", "Zoom in on the {label}.",
                      "Read the text on the {label}.")
-DEMO_IMAGE_SIZE = (448, 336)  # model input (and virtual camera frame) width, height in pixels
-
-
-def demo_cache_dir() -> Path:
-    import os
-
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "eyevla-edge"
-
-
-def demo_bundle(cache: Path, say) -> Path:
-    """The demo bundle: built once from a random tiny checkpoint, then reused.
-
-    The build runs `eyevla-export` in a child process: edge never imports the export side (torch,
-    transformers), so a device install without the export extra still runs everything else.
-    """
-    import os
-    import shutil
-    import subprocess
-    from importlib.metadata import version
-
-    bundle = cache / f"demo-bundle-{version('eyevla-edge')}"
-    if (bundle / "manifest.json").exists():
-        say(f"reusing the demo bundle {bundle}")
-        return bundle
-    cache.mkdir(parents=True, exist_ok=True)
-    checkpoint = cache / "demo-checkpoint"
-    shutil.rmtree(checkpoint, ignore_errors=True)
-    w, h = DEMO_IMAGE_SIZE
-    steps = [["tiny", "--out", str(checkpoint), "--size", "tiny", "--seed", "0"],
-             ["build", "--model", str(checkpoint), "--out", str(bundle), "--quantize", "int8",
-              "--image-size", f"{w}x{h}", "--force", "--threads", "1"]]
-    say("building the demo bundle once (a random tiny checkpoint -> ONNX int8, with eyevla-export) ...")
-    t0 = time.monotonic()
-    env = {**os.environ, "HF_HUB_DISABLE_PROGRESS_BARS": "1", "HF_HUB_OFFLINE": "1",
-           "TRANSFORMERS_VERBOSITY": "error"}
-    try:
-        for args in steps:
-            done = subprocess.run([sys.executable, "-m", "export.cli", *args], env=env,
-                                  capture_output=True, text=True)
-            if done.returncode != 0:
-                tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or ["(no output)"]
-                hint = (" (install the export extra: scripts/setup-venv)"
-                        if "No module named" in tail[0] else "")
-                raise click.ClickException(f"building the demo bundle failed at `eyevla-export {args[0]}`: "
-                                           f"{tail[0]}{hint}; or pass --bundle DIR")
-    finally:
-        shutil.rmtree(checkpoint, ignore_errors=True)
-    say(f"built {bundle} in {time.monotonic() - t0:.1f} s")
-    return bundle
 
 
 @click.command("demo")
-@click.option("--bundle", type=click.Path(file_okay=False), help="Use this bundle instead of the demo one.")
+@click.option("--bundle", default="reference", show_default=True,
+              help="Bundle directory, or the shipped reference model.")
 @click.option("--out", type=click.Path(file_okay=False), default="eyevla-demo", show_default=True,
               help="Where the before/after frames go.")
-@click.option("--seed", type=int, default=1, show_default=True, help="Generated scene.")
+@click.option("--seed", type=int, default=1, show_default=True,
+              help="Generated scene (of the reference model's camera and scene flavour).")
 @click.option("-n", "--n", "n_looks", type=int, default=3, show_default=True, help="Instructions to send.")
 @click.option("--action-source", type=click.Choice(["model", "geometry", "check"]), default="model",
               show_default=True, help="Action from the model, from its box by the geometry, or both "
                                       "compared (check: both printed and drawn).")
-def demo(bundle: str | None, out: str, seed: int, n_looks: int, action_source: str) -> None:
-    """With nothing connected: mock firmware + virtual camera + demo model, a few looks via the API."""
+def demo(bundle: str, out: str, seed: int, n_looks: int, action_source: str) -> None:
+    """With nothing connected: mock firmware + virtual camera + reference model, a few looks via the API."""
     from edge.daemon.api import ApiClient
     from edge.daemon.config import load_config
     from edge.daemon.errors import ServiceError
     from edge.daemon.logs import setup_logging
+    from edge.inference.reference import (
+        REFERENCE,
+        REFERENCE_CAMERA_SPEC,
+        ReferenceBundleMissing,
+        resolve_bundle,
+    )
 
     setup_logging("warning")
     say = click.echo
     say("eyevla-edge demo: mock GRBL firmware on a pty, a virtual PTZ camera on a generated scene, "
         "the daemon and its HTTP API on loopback.")
-    if bundle is None:
-        bundle = str(demo_bundle(demo_cache_dir(), say))
-        say("NOTE: the demo model has RANDOM weights (no trained reference model exists yet): its boxes "
-            "and actions are noise. The demo shows the pipeline, the timings and the scoring, not "
-            "EyeVLA's accuracy.")
-    w, h = DEMO_IMAGE_SIZE
-    camera_spec = f"sim:generate?seed={seed}&w={w}&h={h}&hfov=58"
+    try:
+        if bundle == REFERENCE:
+            say("model: the shipped reference EyeVLA (docs/reference-model.md), trained on generated scenes "
+                "of this virtual camera")
+        bundle = resolve_bundle(bundle)
+    except ReferenceBundleMissing as exc:
+        raise click.ClickException(str(exc)) from None
+    camera_spec = f"{REFERENCE_CAMERA_SPEC}&seed={seed}"
     config = load_config(None, {
         "port": "sim://?fast=1", "camera": camera_spec, "bundle": bundle, "listen": "127.0.0.1:0",
         "start_pose": "home", "settle_ms": 0.0, "action_source": action_source, "park": True,
@@ -141,8 +101,7 @@ def demo(bundle: str | None, out: str, seed: int, n_looks: int, action_source: s
     finally:
         daemon.stop()
     met = sum(verdicts)
-    say(f"\ncompletion criterion met {met}/{len(verdicts)} (random weights: expect about 0). "
-        f"Mount parked. Frames in {out_dir}/.")
+    say(f"\ncompletion criterion met {met}/{len(verdicts)}. Mount parked. Frames in {out_dir}/.")
     if len(verdicts) < n_looks:
         sys.exit(1)
 

@@ -15,6 +15,7 @@ from typing import Any
 import click
 
 from edge.cli.infer import THREADS_HELP
+from edge.inference.reference import REFERENCE_CAMERA_SPEC
 
 SOURCES = ("model", "geometry", "check", "oracle")  # edge.eval.sources.EVAL_SOURCES
 
@@ -36,7 +37,9 @@ def _bad(message: str) -> None:
 
 
 @click.command("eval", cls=_OneLineErrors)
-@click.option("--bundle", help="The bundle to evaluate (from `eyevla-export build`).")
+@click.option("--bundle", default="reference", show_default=True,
+              help="The bundle to evaluate: a directory from `eyevla-export build`, or the shipped "
+                   "reference model.")
 @click.option("--episodes", type=int, default=200, show_default=True, help="Episodes to run.")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Episode seed (same seed: same episodes).")
@@ -45,8 +48,9 @@ def _bad(message: str) -> None:
               help="Use this calibration's camera model (what the runtime believes; truth stays).")
 @click.option("--max-looks", type=int, default=1, show_default=True,
               help="Closed-loop re-look: up to K looks per episode (1 = the paper's single pass).")
-@click.option("--camera", "camera_spec", default="sim:generate?w=448&h=336&hfov=58", show_default=True,
-              help="Virtual-camera template: truth camera keys, noise, blur (the episodes pick the scene).")
+@click.option("--camera", "camera_spec", default=REFERENCE_CAMERA_SPEC, show_default=True,
+              help="Virtual-camera template: truth camera keys, noise, blur, flavour (the episodes pick the "
+                   "scene); the default is the reference model's camera.")
 @click.option("--compare", "compare_bundle", help="A second bundle on the same episodes: report agreement.")
 @click.option("--threads", type=int, default=1, show_default=True, help=THREADS_HELP)
 @click.option("--providers", default=None, help="Execution providers, e.g. 'openvino,cpu' (the syntax of "
@@ -59,10 +63,16 @@ def eval_command(bundle: str | None, episodes: int, seed: int, action_source: st
                  report_dir: str | None, providers: str | None = None) -> None:
     """Score a bundle like the paper: pan/tilt/zoom MAE and completion rate in the virtual camera."""
     from edge.eval.run import EvalError, EvalOptions
+    from edge.inference.reference import ReferenceBundleMissing, resolve_bundle
     from edge.sim.episodes import EpisodeError, EpisodeSettings
 
     if not bundle:
-        _bad("--bundle is missing; pass --bundle DIR (build one with `eyevla-export build`)")
+        _bad("--bundle is empty; pass --bundle DIR (build one with `eyevla-export build`) or reference")
+    try:
+        bundle = resolve_bundle(bundle)
+        compare_bundle = compare_bundle and resolve_bundle(compare_bundle)
+    except ReferenceBundleMissing as exc:
+        _bad(str(exc))
     for name, path in (("--bundle", bundle), ("--compare", compare_bundle)):
         if path is not None and not (Path(path) / "manifest.json").is_file():
             _bad(f"{name} {path}: no bundle there (no manifest.json); pass a directory from "

@@ -111,7 +111,8 @@ def _report(d: Any) -> str:
 
 
 @click.command("infer")
-@click.option("--bundle", "bundle_dir", required=True, type=click.Path(), help="Bundle directory.")
+@click.option("--bundle", "bundle_dir", default="reference", show_default=True,
+              help="Bundle directory, or the shipped reference model.")
 @click.option("--image", required=True, type=click.Path(), help="Camera frame: a PNG/JPEG file.")
 @click.option("--instruction", required=True, help="What to look at, e.g. 'What is the brand of the pen?'.")
 @click.option("--json", "as_json", is_flag=True, help="Print the decision as JSON.")
@@ -147,6 +148,7 @@ def infer(bundle_dir: str, image: str, instruction: str, as_json: bool, overlay:
     """Decide once: bbox, action and timings for one image and one instruction."""
     from edge.inference.generate import Sampling
     from edge.inference.grammar import ActionLimits
+    from edge.inference.reference import ReferenceBundleMissing, resolve_bundle
     from edge.inference.runtime import CheckTolerance, Runtime
 
     frame = read_image(image)
@@ -167,7 +169,7 @@ def infer(bundle_dir: str, image: str, instruction: str, as_json: bool, overlay:
         if action_source != "model" and camera is None:
             raise click.ClickException(f"--action-source {action_source} needs --calibration FILE (the "
                                        f"camera model); or use --action-source model")
-        runtime = Runtime.load(bundle_dir, threads=threads, providers=list(providers) or None,
+        runtime = Runtime.load(resolve_bundle(bundle_dir), threads=threads, providers=list(providers) or None,
                                forced_runs=not no_forced_runs, spin=not no_spin)
         w, h = runtime.input_size
         if (frame.shape[1], frame.shape[0]) != (w, h):
@@ -179,7 +181,7 @@ def infer(bundle_dir: str, image: str, instruction: str, as_json: bool, overlay:
         decision = runtime.decide(frame, instruction, limits=limits, action_source=action_source,
                                   camera=camera, pose=start, sampling=sampling,
                                   tolerance=CheckTolerance(*tol))
-    except ValueError as exc:  # BundleError, CalibrationFileError and bad input are all ValueErrors
+    except (ValueError, ReferenceBundleMissing) as exc:  # BundleError, CalibrationFileError, bad input
         raise click.ClickException(str(exc)) from exc
     if overlay is not None:
         import cv2

@@ -72,13 +72,14 @@ def _inject_sim_fault(mount: Any, fault: str) -> None:
 
 
 def load_runtime(config: Any) -> Any:
-    """The model runtime for config.bundle (verifies the bundle)."""
+    """The model runtime for config.bundle ("reference": the shipped model; verifies the bundle)."""
+    from edge.inference.reference import resolve_bundle
     from edge.inference.runtime import Runtime
 
     options: dict[str, Any] = {"threads": config.threads}
     if config.providers:
         options["providers"] = list(config.providers)
-    return Runtime.load(config.bundle, **options)
+    return Runtime.load(resolve_bundle(config.bundle), **options)
 
 
 def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bool = True) -> Daemon:
@@ -101,7 +102,8 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
     if runtime is None:
         if not config.bundle:
             raise click.ClickException("no model bundle: pass --bundle DIR or set bundle in edge.toml "
-                                       "(build one with `eyevla-export build`)")
+                                       "(build one with `eyevla-export build`); --bundle reference runs "
+                                       "the shipped reference model, trained on generated scenes only")
         notifier.status("verifying the bundle")
         t0 = time.monotonic()
         try:
@@ -203,7 +205,8 @@ class _Numbers(click.ParamType):
 @click.option("--port", help="Mount port: /dev/ttyUSB0, /dev/serial/by-id/..., a pty, or sim:// (mock).")
 @click.option("--bridge", type=click.Choice(["grbl", "modbus"]), help="Firmware bridge  [default: grbl]")
 @click.option("--camera", help="Camera: index, device, file, URL, GStreamer pipeline, sim:...  [default: 0]")
-@click.option("--bundle", type=click.Path(file_okay=False), help="Model bundle directory.")
+@click.option("--bundle", type=click.Path(file_okay=False),
+              help="Model bundle directory, or 'reference' (the shipped model, trained on generated scenes).")
 @click.option("--calibration", type=click.Path(dir_okay=False), help="Calibration JSON (limits, camera).")
 @click.option("--listen", help="API address HOST:PORT or unix:PATH  [default: 127.0.0.1:8765]")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False),

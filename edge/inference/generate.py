@@ -10,6 +10,10 @@ decoder reads from and writes into alternately (ORT I/O binding, no per-token al
 the cache on our side), and the attention mask, position ids, embeddings and hidden state have fixed
 homes too. The decoder returns the last position's hidden state only; logits are computed for the
 grammar's rows of `lm_head` alone (a few dozen of ~152k).
+
+On an accelerator (`kv_device`: the decoder session's first provider is CUDA or TensorRT) the arenas
+are device memory (`OrtValue`s): the cache never crosses the bus; per call only the new positions'
+embeddings, mask and position ids go in and one hidden state (hidden_size floats) comes back.
 """
 
 from __future__ import annotations
@@ -22,6 +26,15 @@ import numpy as np
 
 from edge.inference.grammar import OutputGrammar
 
+# Providers whose sessions read and write device memory: the KV arenas then live there.
+DEVICE_OF_PROVIDER = {"CUDAExecutionProvider": "cuda", "TensorrtExecutionProvider": "cuda",
+                      "NvTensorRTRTXExecutionProvider": "cuda"}
+
+
+def kv_device(providers: Sequence[str]) -> str:
+    """Where a decoder session with these providers (most preferred first) wants its KV cache."""
+    return DEVICE_OF_PROVIDER.get(providers[0], "cpu") if providers else "cpu"
+
 
 def _bind(binding, name: str, array: np.ndarray, output: bool = False) -> None:
     """Bind a C-contiguous numpy array (input or output) to an ORT I/O binding without copying."""
@@ -29,6 +42,22 @@ def _bind(binding, name: str, array: np.ndarray, output: bool = False) -> None:
         raise ValueError(f"{name}: the buffer must be C-contiguous")
     bind = binding.bind_output if output else binding.bind_input
     bind(name, "cpu", 0, array.dtype.type, list(array.shape), array.ctypes.data)
+
+
+class _DeviceArenas:
+    """The KV arenas as `OrtValue`s on `device` ([side][layer tensor], each `per` float32s): a
+    tensor's first `kv_heads * length * head_dim` elements are bound with their [1, H, L, D] shape."""
+
+    def __init__(self, n_tensors: int, per: int, device: str, device_id: int):
+        import onnxruntime as ort
+
+        self.device, self.device_id = device, device_id
+        self.values = [[ort.OrtValue.ortvalue_from_shape_and_type([per], np.float32, device, device_id)
+                        for _ in range(n_tensors)] for _side in range(2)]
+
+    def bind(self, binding, name: str, side: int, tensor: int, shape: list[int], output: bool) -> None:
+        bind = binding.bind_output if output else binding.bind_input
+        bind(name, self.device, self.device_id, np.float32, shape, self.values[side][tensor].data_ptr())
 
 
 class DecoderRunner:
@@ -40,8 +69,13 @@ class DecoderRunner:
     """
 
     def __init__(self, session, n_layers: int, kv_heads: int, head_dim: int, hidden_size: int,
-                 capacity: int = 512):
+                 capacity: int = 512, kv_device: str = "cpu", device_id: int = 0,
+                 resident: bool | None = None):
+        """`kv_device`: "cpu" or an accelerator ("cuda") the arenas live on; `resident` (default: off
+        the CPU) makes them `OrtValue`s even on the CPU, the device code path without a device."""
         self.session = session
+        self.kv_device, self.device_id = kv_device, device_id
+        self.resident = kv_device != "cpu" if resident is None else resident
         self.n_layers, self.kv_heads, self.head_dim = n_layers, kv_heads, head_dim
         self.hidden_size = hidden_size
         self.past_names = [f"past_key_values.{i}.{kv}" for i in range(n_layers) for kv in ("key", "value")]
@@ -66,7 +100,10 @@ class DecoderRunner:
             return
         per = self.kv_heads * positions * self.head_dim
         # [side, layer tensor, flat]: the decoder reads side s and writes side 1 - s.
-        self._arena = np.zeros((2, 2 * self.n_layers, per), dtype=np.float32)
+        if self.resident:
+            self._device = _DeviceArenas(2 * self.n_layers, per, self.kv_device, self.device_id)
+        else:
+            self._arena = np.zeros((2, 2 * self.n_layers, per), dtype=np.float32)
         self._mask = np.ones((1, positions), dtype=np.int64)
         self._positions = np.zeros(3 * positions, dtype=np.int64)
         self.capacity = positions
@@ -98,11 +135,18 @@ class DecoderRunner:
         _bind(b, "inputs_embeds", embeds)
         _bind(b, "attention_mask", self._mask[:, :total])
         _bind(b, "position_ids", positions)
-        for j, name in enumerate(self.past_names):
-            _bind(b, name, self._kv(side, j, past))
         _bind(b, "hidden_states", self._hidden, output=True)
-        for j, name in enumerate(self.present_names):
-            _bind(b, name, self._kv(1 - side, j, total), output=True)
+        if self.resident:
+            kv = [1, self.kv_heads, 0, self.head_dim]
+            for j, (past_name, present_name) in enumerate(zip(self.past_names, self.present_names,
+                                                              strict=True)):
+                self._device.bind(b, past_name, side, j, [*kv[:2], past, kv[3]], output=False)
+                self._device.bind(b, present_name, 1 - side, j, [*kv[:2], total, kv[3]], output=True)
+        else:
+            for j, name in enumerate(self.past_names):
+                _bind(b, name, self._kv(side, j, past))
+            for j, name in enumerate(self.present_names):
+                _bind(b, name, self._kv(1 - side, j, total), output=True)
         self.session.run_with_iobinding(b)
         self._side, self.length = 1 - side, total
         self.calls += 1

@@ -19,6 +19,12 @@ Fallback: without `cpu` in the list, a node no listed provider can run is not qu
 CPU. A graph whose heavy nodes (matrix products, convolutions, attention) would land on the CPU is an
 error naming them; light ones (ORT keeps shape arithmetic on the CPU on purpose) are logged with their
 count. With `cpu` listed the fallback is accepted, and still logged with the node count per provider.
+
+Targets (manifest "target", `eyevla-export build --target`; docs/bundle.md, Targets): `check_target`
+refuses a bundle whose target does not list the first provider, and a non-cpu bundle with no providers
+given; an explicit `cpu` first runs any bundle, with a warning. `TARGET_OPS` keeps, per target, the op
+types its provider has kernels for (CUDA_OPS, OPENVINO_OPS, TENSORRT_OPS): the export checks every
+graph it writes against them, and CI checks the bundles (`unsupported_ops(onnx_op_types(path), t)`).
 """
 
 from __future__ import annotations
@@ -166,20 +172,33 @@ def check_target(manifest: Mapping[str, Any], specs: Sequence[ProviderSpec]) -> 
     """The bundle's target (manifest "target", default "cpu"), checked against the first provider
     (when it is one a target names; for any other, `open_session`'s placement check decides).
 
-    ProviderError when the bundle was built for another kind of device than the one asked for.
+    ProviderError when the bundle was built for another kind of device than the one asked for, and
+    for a non-cpu bundle loaded with no providers given (the implicit CPU default). An explicit
+    `cpu` first is the documented escape (parity checks, a GPU-less bench): the CPU EP has a kernel
+    for every op the writers emit for any target (MatMulNBits included), so it runs, slower than a
+    `cpu` bundle would; it is logged as a warning, never silent.
     """
     target = str(manifest.get("target", "cpu"))
     if target not in TARGETS:
         raise ProviderError(f"the bundle's manifest names target {target!r}, which this runtime does not "
                             f"know (known: {', '.join(TARGETS)}); update eyevla-edge or rebuild the bundle")
     primary = specs[0].name if specs else CPU
+    wanted = ALIASES_BY_NAME.get(TARGETS[target][0], TARGETS[target][0])
+    if not specs and CPU not in TARGETS[target]:
+        raise ProviderError(f"the bundle is built for target {target!r} but no providers were given (= the "
+                            f"CPU); pass --providers {wanted} (providers = [\"{wanted}\"] in edge.toml), or "
+                            f"--providers cpu to run it on the CPU on purpose")
+    if primary == CPU and CPU not in TARGETS[target]:
+        _log.warning(f"event=target_mismatch target={target} provider=cpu: a {target} bundle on the CPU "
+                     f"on request (correct, slower than a cpu bundle)")
+        return target
     judged = {n for names in TARGETS.values() for n in names}  # others (DML, CoreML): placement decides
     if primary in judged and primary not in TARGETS[target]:
         fits = [t for t, names in TARGETS.items() if primary in names]
         fix = f"rebuild it with eyevla-export build --target {fits[0]}"
         raise ProviderError(f"the bundle is built for target {target!r} (providers: "
                             f"{', '.join(TARGETS[target])}) but {primary} was asked for; {fix}, or pass "
-                            f"--providers {ALIASES_BY_NAME.get(TARGETS[target][0], TARGETS[target][0])}")
+                            f"--providers {wanted}")
     return target
 
 
@@ -322,7 +341,50 @@ com.microsoft:GroupQueryAttention com.microsoft:MatMulNBits com.microsoft:MultiH
 com.microsoft:QuickGelu com.microsoft:RotaryEmbedding com.microsoft:SkipLayerNormalization
 com.microsoft:SkipSimplifiedLayerNormalization
 """.split())  # noqa: SIM905 (a table, kept readable)
-TARGET_OPS = {"cuda": CUDA_OPS}
+# TensorRT's ONNX parser (onnx-tensorrt docs/operators.md, the "Y" rows; LayerNormalization from 8.6).
+# Not there: DynamicQuantizeLinear, MatMulInteger, QLinearMatMul/Conv and every com.microsoft op
+# (MatMulNBits included), so no quantized bundle of today's writers is a TensorRT graph.
+TENSORRT_OPS = frozenset("""
+Abs Acos Acosh Add And ArgMax ArgMin Asin Asinh Atan Atanh AveragePool BatchNormalization Cast Ceil Celu
+Clip Concat Constant ConstantOfShape Conv ConvTranspose Cos Cosh CumSum DepthToSpace DequantizeLinear Div
+Dropout Einsum Elu Equal Erf Exp Expand EyeLike Flatten Floor GRU Gather GatherElements GatherND Gemm
+GlobalAveragePool GlobalLpPool GlobalMaxPool Greater GreaterOrEqual GridSample HardSigmoid HardSwish
+Identity If ImageScaler InstanceNormalization IsNaN LRN LSTM LayerNormalization LeakyRelu Less LessOrEqual
+Log LogSoftmax Loop LpNormalization LpPool MatMul Max MaxPool Mean MeanVarianceNormalization Min Mod Mul
+Neg NonMaxSuppression NonZero Not OneHot Or PRelu Pad ParametricSoftplus Pow QuantizeLinear RNN
+RandomNormal RandomNormalLike RandomUniform RandomUniformLike Range Reciprocal ReduceL1 ReduceL2
+ReduceLogSum ReduceLogSumExp ReduceMax ReduceMean ReduceMin ReduceProd ReduceSum ReduceSumSquare Relu
+Reshape Resize ReverseSequence RoiAlign Round ScaledTanh Scan Scatter ScatterElements ScatterND Selu Shape
+Shrink Sigmoid Sign Sin Sinh Size Slice Softmax Softplus Softsign SpaceToDepth Split Sqrt Squeeze Sub Sum
+Tan Tanh ThresholdedRelu Tile TopK Transpose Trilu Unsqueeze Upsample Where Xor
+""".split())  # noqa: SIM905
+# OpenVINO EP (onnxruntime providers/openvino/ov_versions/data_ops.cc, supported_op_mode, 2024.4+).
+# It has DynamicQuantizeLinear, MatMulInteger and MatMulNBits (every --weights), QLinearConv and
+# QLinearMatMul, but not com.microsoft QGemm (the static int8 vision graph's linear layers).
+OPENVINO_OPS = frozenset("""
+Abs Acos Acosh Add And ArgMax ArgMin Asin Asinh Atan Atanh AveragePool BatchNormalization BitShift
+BitwiseAnd BitwiseNot BitwiseOr BitwiseXor BlackmanWindow Cast CastLike Ceil Celu Clip Compress Concat
+Constant ConstantOfShape Conv ConvInteger ConvTranspose Cos Cosh CumSum DFT DepthToSpace DequantizeLinear
+Div Dropout DynamicQuantizeLinear Einsum Elu Equal Erf Exp Expand EyeLike Flatten Floor GRU Gather
+GatherElements GatherND Gelu Gemm GlobalAveragePool GlobalLpPool GlobalMaxPool Greater GreaterOrEqual
+GridSample GroupNormalization HammingWindow HardSigmoid HardSwish Hardmax Identity If ImageScaler
+InstanceNormalization IsFinite IsInf IsNaN LRN LSTM LayerNormalization LeakyRelu Less LessOrEqual Log
+LogSoftmax Loop LpNormalization MatMul MatMulInteger Max MaxPool MaxRoiPool Mean MeanVarianceNormalization
+Min Mish Mod Mul Multinomial Neg NonMaxSuppression NonZero Not OneHot Or PRelu Pad Pow QLinearConv
+QLinearMatMul QuantizeLinear RNN RandomNormal RandomNormalLike RandomUniform RandomUniformLike Range
+Reciprocal ReduceL1 ReduceL2 ReduceLogSum ReduceLogSumExp ReduceMax ReduceMean ReduceMin ReduceProd
+ReduceSum ReduceSumSquare Relu Reshape Resize ReverseSequence RoiAlign Round STFT Scan Scatter
+ScatterElements ScatterND Selu Shape Shrink Sigmoid Sign SimplifiedLayerNormalization Sin Sinh Size Slice
+Softmax Softplus Softsign SpaceToDepth Split Sqrt Squeeze Sub Sum Tan Tanh ThresholdedRelu Tile TopK
+Transpose Trilu Unique Unsqueeze Upsample Where Xor
+com.microsoft:Attention com.microsoft:BiasGelu com.microsoft:EmbedLayerNormalization com.microsoft:FusedGemm
+com.microsoft:FusedMatMul com.microsoft:MatMulIntegerToFloat com.microsoft:MatMulNBits
+com.microsoft:QLinearAdd com.microsoft:QLinearMul com.microsoft:QuickGelu
+com.microsoft:SkipLayerNormalization com.microsoft:SkipSimplifiedLayerNormalization
+""".split())  # noqa: SIM905
+TARGET_OPS = {"cuda": CUDA_OPS, "tensorrt": TENSORRT_OPS, "openvino": OPENVINO_OPS}
+# onnxruntime turns Constant nodes into initializers when it loads a graph: no provider runs them.
+LOAD_TIME_OPS = frozenset({"Constant"})
 
 
 def op_key(domain: str, op_type: str) -> str:
@@ -331,10 +393,11 @@ def op_key(domain: str, op_type: str) -> str:
 
 
 def unsupported_ops(ops: Iterable[tuple[str, str]], target: str) -> dict[str, int]:
-    """The (domain, op_type) pairs of a graph that `target`'s provider has no kernel for, counted."""
+    """The (domain, op_type) pairs of a graph that `target`'s provider has no kernel for, counted
+    (Constant nodes excepted: onnxruntime folds them into initializers at load)."""
     if target not in TARGET_OPS:
         raise ProviderError(f"no kernel list is kept for target {target!r} (kept: {', '.join(TARGET_OPS)})")
-    kept = TARGET_OPS[target]
+    kept = TARGET_OPS[target] | LOAD_TIME_OPS
     return dict(Counter(k for k in (op_key(d, t) for d, t in ops) if k not in kept))
 
 

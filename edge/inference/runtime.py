@@ -28,7 +28,14 @@ import numpy as np
 
 from edge.actions import AXES, Action
 from edge.inference.bundle import Bundle
-from edge.inference.generate import DecoderRunner, EmbedRunner, GenerationResult, Sampling, generate
+from edge.inference.generate import (
+    DecoderRunner,
+    EmbedRunner,
+    GenerationResult,
+    Sampling,
+    generate,
+    kv_device,
+)
 from edge.inference.grammar import ActionLimits, OutputGrammar, corner_separator_tokens
 from edge.inference.preprocess import PreparedImage, build_prompt_ids, prepare_image, rope_position_ids
 from edge.inference.providers import (
@@ -160,6 +167,13 @@ def resolve_providers(providers: Any) -> list:
     return [p.entry() for p in specs] or ["CPUExecutionProvider"]
 
 
+def _device_id(session) -> int:
+    """The device id the session's first provider was given (0 when it has none)."""
+    providers = session.get_providers()
+    options = session.get_provider_options().get(providers[0], {}) if providers else {}
+    return int(options.get("device_id", 0) or 0)
+
+
 class _GrammarHead:
     """lm_head rows for the tokens the grammar can ever allow, fp32 (dequantised once): the masking
     hook computes logits for the currently allowed rows only.
@@ -225,7 +239,9 @@ class Runtime:
                              f"decoder's hidden size is {text.hidden_size}; rebuild the bundle")
         capacity = pre.n_image_tokens + 512
         self._decoder = DecoderRunner(self._decoder_session, text.num_layers, text.num_kv_heads,
-                                      text.head_dim, text.hidden_size, capacity)
+                                      text.head_dim, text.hidden_size, capacity,
+                                      kv_device=kv_device(self._decoder_session.get_providers()),
+                                      device_id=_device_id(self._decoder_session))
         self._embed = EmbedRunner(self._embed_session, text.hidden_size, capacity)
         vis_in = self._vision.get_inputs()[0]
         self._vision_input = vis_in.name
@@ -277,11 +293,14 @@ class Runtime:
     @property
     def providers_in_use(self) -> dict[str, dict[str, Any]]:
         """Per graph: the providers its session holds (most preferred first) and, where they were
-        counted, the nodes each runs (-1: all of them, not counted). For `/v1/status` and the logs."""
+        counted, the nodes each runs (-1: all of them, not counted); for the decoder also where its KV
+        cache lives ("cpu" or "cuda"). For `/v1/status` and the logs."""
         sessions = {"vision": self._vision, "embed": self._embed_session, "decoder": self._decoder_session}
         placement = getattr(self, "_placement", {})
-        return {k: {"providers": list(s.get_providers()), "nodes": dict(placement.get(k, {}))}
+        used = {k: {"providers": list(s.get_providers()), "nodes": dict(placement.get(k, {}))}
                 for k, s in sessions.items()}
+        used["decoder"]["kv_cache"] = self._decoder.kv_device  # where the KV arenas live
+        return used
 
     @property
     def decoder_calls_total(self) -> int:

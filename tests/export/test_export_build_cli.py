@@ -57,7 +57,7 @@ def test_the_traced_exporter_stays_reachable(tiny_checkpoint, tmp_path):
 
 @pytest.mark.parametrize(("extra", "message"), [
     (["--exporter", "torchscript", "--weights", "nbits4"], "use --exporter streamed (the default) for nbits"),
-    (["--exporter", "dynamo", "--block-size", "64"], "--embed and --block-size need the streamed exporter"),
+    (["--exporter", "dynamo", "--block-size", "64"], "--block-size and --vision int8 need the str"),
     (["--weights", "fp32", "--quantize", "int8"], "--weights fp32 contradicts --quantize int8"),
     (["--quantize", "fp32", "--int8-method", "nbits8"], "--int8-method nbits8 means nothing with --quantize"),
     (["--weights", "nbits4", "--int8-method", "dynamic"], "nbits4 contradicts --int8-method dynamic"),

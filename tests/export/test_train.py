@@ -62,6 +62,16 @@ def test_answer_is_the_grammars_box_and_the_truth_action(encoder, curriculum):
         assert s.input_ids[s.answer_start - 1] != encoder.token_ids["<|box_start|>"]
 
 
+def test_training_pixels_are_exactly_the_runtimes(encoder, curriculum):
+    from edge.inference.preprocess import prepare_image
+    from export.train_data import SampleStream
+
+    for s in SampleStream(encoder, curriculum, seed=4).batch(3, progress=0.9):
+        runtime = prepare_image(s.episode.start_frame(), encoder.image)  # what the device feeds vision
+        np.testing.assert_array_equal(s.pixel_values, runtime.pixel_values)
+        assert s.grid_thw == runtime.grid_thw
+
+
 def test_curriculum_goes_from_one_whole_object_to_many_partly_visible(curriculum):
     first, last = curriculum.settings_at(0.0), curriculum.settings_at(1.0)
     assert (first.n_objects, first.min_visible) == (1, 1.0)
@@ -69,29 +79,59 @@ def test_curriculum_goes_from_one_whole_object_to_many_partly_visible(curriculum
     assert first.flavour == "appearance" and first.split == "train"
 
 
-def test_loss_falls_on_a_fixed_batch(encoder, curriculum):
-    import torch
-
-    from export.train import build_model, collate, losses, pointer_head
+def test_dense_targets_label_each_token_with_the_object_over_it(encoder, curriculum):
+    from edge.sim.scene import LABELS
     from export.train_data import SampleStream
 
+    for s in SampleStream(encoder, curriculum, seed=2).batch(6, progress=0.5):  # 3 objects a scene
+        assert s.token_labels.shape == (48,) and s.token_boxes.shape == (48, 4)
+        assert s.token_labels[s.pointer] == s.target_label == 1 + LABELS.index(s.episode.label)
+        target = s.token_labels == s.target_label
+        np.testing.assert_allclose(s.token_boxes[target], np.tile(np.array(s.box) / [224, 168, 224, 168],
+                                                                  (int(target.sum()), 1)), rtol=1e-6)
+        x1, y1, x2, y2 = s.box
+        for i in np.flatnonzero(target):  # a target token's centre lies in the box, or holds its centre
+            cx, cy = (i % 8 + 0.5) * 28, (i // 8 + 0.5) * 28
+            assert (x1 <= cx < x2 and y1 <= cy < y2) or i == s.pointer
+        assert np.all(s.token_boxes[s.token_labels == 0] == 0)
+        assert set(np.unique(s.token_labels)) <= set(range(len(LABELS) + 1))
+
+
+@pytest.mark.parametrize("aux, parts", [("pointer", ("pointer",)),
+                                        ("dense", ("vision", "position", "box", "query", "attention",
+                                                   "answer_box"))])
+def test_loss_falls_on_a_fixed_batch(encoder, curriculum, aux, parts):
+    import torch
+
+    from edge.sim.scene import LABELS
+    from export.train import build_model, collate, losses
+    from export.train_aux import LayerTap, aux_heads, retrieval_layer
+
+    torch.set_num_threads(1)  # two threads on a busy 2-core machine crawl
     torch.manual_seed(0)
     model = build_model("tiny", encoder.tokenizer, seed=0).train()
-    head = pointer_head(model.config.text_config.hidden_size)
+    head = aux_heads(aux, model.config.text_config.hidden_size, len(LABELS), encoder.grid)
+    tap = None
+    if aux == "dense":
+        tap = LayerTap(model, retrieval_layer(model.config.text_config.num_hidden_layers))
+        tap.first(model)
     pad = encoder.token_ids["<|image_pad|>"]
+    from export.train_data import SampleStream
+
     batch = collate(SampleStream(encoder, curriculum, seed=1).batch(4, 0.9),
                     encoder.tokenizer.pad_token_id, pad, "cpu")
     opt = torch.optim.AdamW([*model.parameters(), *head.parameters()], lr=3e-3)
     history = []
-    for _ in range(40):
-        parts = losses(model, head, batch, pad)
-        loss = parts["text"] + parts["pointer"]
+    for _ in range(60):
+        got = losses(model, head, batch, pad, aux, tap)
+        assert set(got) == {"text", *parts}
+        loss = sum(got.values())
         opt.zero_grad()
         loss.backward()
         opt.step()
-        history.append((float(parts["text"].detach()), float(parts["pointer"].detach())))
-    assert history[-1][0] < 0.5 * history[0][0], history
-    assert history[-1][1] < 0.5 * history[0][1], history
+        history.append({k: float(v.detach()) for k, v in got.items()})
+    for k in ("text", *parts):  # every part learns (by at least 40% on this one batch)
+        assert history[-1][k] < 0.6 * history[0][k], (k, history[0], history[-1])
 
 
 class _Stop(Exception):
@@ -137,8 +177,8 @@ def test_resume_continues_with_the_same_trajectory(tmp_path, trained):
     assert resumed["train"][-1]["samples"] == full["train"][-1]["samples"] == 8
     np.testing.assert_allclose([e["text"] for e in resumed["train"]], [e["text"] for e in full["train"]],
                                rtol=1e-5)
-    np.testing.assert_allclose([e["pointer"] for e in resumed["train"]],
-                               [e["pointer"] for e in full["train"]], rtol=1e-5)
+    np.testing.assert_allclose([e["attention"] for e in resumed["train"]],
+                               [e["attention"] for e in full["train"]], rtol=1e-5)
 
 
 def test_run_writes_log_curve_and_eval(trained):

@@ -162,10 +162,10 @@ def test_load_every_request_answered(sim_daemon):
     assert client.call("GET", "/healthz")["ok"] is True
 
 
-if __name__ == "__main__":  # figures on the demo bundle: python tests/test_daemon_load.py
-    from edge.cli.demo import demo_bundle, demo_cache_dir
+if __name__ == "__main__":  # figures on the reference bundle: python tests/edge/daemon/test_daemon_load.py
+    from edge.inference.reference import REFERENCE_CAMERA_SPEC, resolve_bundle
 
-    daemon = make_daemon(demo_bundle(demo_cache_dir(), print), camera="sim:generate?seed=2&w=448&h=336")
+    daemon = make_daemon(resolve_bundle("reference"), camera=f"{REFERENCE_CAMERA_SPEC}&seed=2")
     try:
         print(summary(run_load(ApiClient(daemon.server.address, timeout_s=60))))
     finally:

@@ -135,7 +135,7 @@ def test_bad_arguments_give_one_line_and_exit_2(tiny_bundle_int8, args, words):
     assert len(got.output.strip().splitlines()) == 1 and words in got.output
 
 
-@pytest.mark.parametrize("args, words", [([], "--bundle is missing"),
+@pytest.mark.parametrize("args, words", [(["--bundle", ""], "--bundle is empty"),
                                          (["--bundle", "/nonexistent"], "no bundle")])
 def test_a_missing_bundle_gives_one_line_and_exit_2(args, words):
     got = CliRunner().invoke(main, ["eval", *args])

@@ -124,29 +124,38 @@ def test_placement_is_read_from_the_verbose_log():
 
 @pytest.mark.parametrize("target, providers, ok", [
     (None, "cpu", True), (None, "openvino,cpu", True), ("cpu", "", True), ("cuda", "cuda", True),
-    ("cuda", "tensorrt,cuda", True), ("openvino", "openvino,cpu", True),
-    (None, "cuda,cpu", False), ("cuda", "cpu", False), ("tensorrt", "cuda", False),
-    ("cpu", "tensorrt", False), (None, "AzureExecutionProvider", True),  # no target names Azure
+    ("cuda", "tensorrt,cuda", True), ("openvino", "openvino,cpu", True), ("openvino", "", True),
+    (None, "cuda,cpu", False), ("tensorrt", "cuda", False), ("cpu", "tensorrt", False),
+    ("cuda", "openvino", False), (None, "AzureExecutionProvider", True),  # no target names Azure
+    ("cuda", "", False), ("tensorrt", "", False),  # no providers given: the CPU by default, refused
+    ("cuda", "cpu", True), ("tensorrt", "cpu,cuda", True),  # the CPU asked for: the documented escape
 ])
-def test_the_bundle_target_must_match_the_first_provider(target, providers, ok):
+def test_the_bundle_target_must_match_the_first_provider(target, providers, ok, caplog):
     manifest = {} if target is None else {"target": target}
     specs = parse_providers(providers)
-    if ok:
-        assert check_target(manifest, specs) == (target or "cpu")
-    else:
-        with pytest.raises(ProviderError, match=r"built for target .* --target|--providers"):
-            check_target(manifest, specs)
+    with caplog.at_level(logging.WARNING, logger="eyevla.inference"):
+        if ok:
+            assert check_target(manifest, specs) == (target or "cpu")
+        else:
+            with pytest.raises(ProviderError, match=r"built for target .*(--target|--providers)"):
+                check_target(manifest, specs)
+    escaped = [r.getMessage() for r in caplog.records if "event=target_mismatch" in r.getMessage()]
+    assert bool(escaped) == (ok and target in ("cuda", "tensorrt") and specs[0].name == CPU)
     with pytest.raises(ProviderError, match=r"'npu'.*known: cpu"):
         check_target({"target": "npu"}, [ProviderSpec(CPU)])
 
 
-def test_the_runtime_refuses_a_cuda_bundle_on_the_cpu(tiny_bundle_fp32, tmp_path):
+def test_the_runtime_refuses_a_cuda_bundle_by_default_and_runs_it_on_the_cpu_on_request(
+        tiny_bundle_fp32, tmp_path):
     copy = shutil.copytree(tiny_bundle_fp32, tmp_path / "bundle")
     manifest = json.loads((copy / "manifest.json").read_text())
     manifest["target"] = "cuda"
     (copy / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(ProviderError, match=r"built for target 'cuda'.*CPUExecutionProvider was asked for"):
+    with pytest.raises(ProviderError, match=r"built for target 'cuda' but no providers were given.*"
+                                            r"--providers cuda.*--providers cpu"):
         Runtime.load(copy, threads=1)
+    runtime = Runtime.load(copy, threads=1, providers="cpu")
+    assert runtime.providers_in_use["decoder"]["providers"] == [CPU]
 
 
 def _graph(path, nodes):
@@ -209,3 +218,13 @@ def test_edge_toml_takes_the_same_syntax(tmp_path):
     bad.write_text('providers = ["cuda:device_id"]\n')
     with pytest.raises(ConfigError, match=r"bad\.toml: providers: option 'device_id' of CUDA"):
         read_config_file(bad)
+
+
+def test_the_tensorrt_and_openvino_lists_and_constants():
+    ops = [("", "Constant"), ("", "DynamicQuantizeLinear"), ("", "MatMulInteger"),
+           ("com.microsoft", "MatMulNBits"), ("com.microsoft", "QGemm"), ("", "MatMul")]
+    # Constant nodes become initializers when onnxruntime loads a graph: no provider is asked to run them
+    assert unsupported_ops(ops, "tensorrt") == {"DynamicQuantizeLinear": 1, "MatMulInteger": 1,
+                                                "com.microsoft:MatMulNBits": 1, "com.microsoft:QGemm": 1}
+    assert unsupported_ops(ops, "openvino") == {"com.microsoft:QGemm": 1}
+    assert unsupported_ops(ops, "cuda") == {"DynamicQuantizeLinear": 1, "com.microsoft:QGemm": 1}

@@ -267,6 +267,26 @@ def test_buffers_are_reused_across_decisions(rt):
     assert rt.decoder_calls_total - calls == d.decoder_calls
 
 
+def test_a_device_resident_kv_cache_gives_the_same_tokens(tiny_bundle_fp32):
+    """The accelerator path (KV arenas as OrtValues bound by pointer, never copied to the host), run
+    on the CPU device: the same tokens and hidden states as the numpy arenas, across a regrowth."""
+    from edge.inference.generate import DecoderRunner, kv_device
+
+    plain, resident = Runtime.load(tiny_bundle_fp32, threads=1), Runtime.load(tiny_bundle_fp32, threads=1)
+    d = resident._decoder
+    resident._decoder = DecoderRunner(d.session, d.n_layers, d.kv_heads, d.head_dim, d.hidden_size,
+                                      capacity=8, resident=True)  # too small: regrows on the prefill
+    assert resident._decoder.resident and not plain._decoder.resident
+    for frame, instruction in zip(FRAMES, INSTRUCTIONS * 2, strict=False):
+        a, b = plain.decide(frame, instruction), resident.decide(frame, instruction)
+        assert a.tokens == b.tokens and a.decoder_calls == b.decoder_calls
+    assert resident._decoder.capacity > 8
+    assert kv_device(["CUDAExecutionProvider", "CPUExecutionProvider"]) == "cuda"
+    assert kv_device(["TensorrtExecutionProvider", "CUDAExecutionProvider"]) == "cuda"
+    assert kv_device(["OpenVINOExecutionProvider", "CPUExecutionProvider"]) == kv_device([]) == "cpu"
+    assert plain.providers_in_use["decoder"]["kv_cache"] == "cpu"
+
+
 # int8 vs fp32, stated tolerance: on the fixed prompt set below (4 frames x 2 instructions) every decoded
 # action of the int8 bundle is within 0.5° pan, 0.5° tilt and 5 zoom units of the fp32 bundle's (the tiny
 # bundles agree exactly today). Not for the `sharp` model: its 6x attention makes a random network

@@ -1,0 +1,81 @@
+"""The shipped reference model (edge.inference.reference): its bundle checks its hashes, a changed byte is
+refused, a quick eval in its camera stays above a floor well under the model card's figures, and its
+checkpoint rebuilds into a bundle that agrees with transformers."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from edge.cli.main import main
+from edge.eval.run import EvalOptions, Rig
+from edge.eval.score import summarise
+from edge.inference.bundle import Bundle, BundleError
+from edge.inference.reference import REFERENCE_CAMERA_SPEC, reference_bundle_dir, resolve_bundle
+from edge.inference.runtime import Runtime
+
+ROOT = Path(__file__).resolve().parents[2]
+CHECKPOINT = ROOT / "export" / "reference_checkpoint"
+# docs/reference-model.md measured CR 1-look and IoU > 0.5 on 200 episodes; the floors sit well under
+# them, so 20 episodes of noise never trip them, and a broken model (about 0) always does.
+FLOOR_CR = 0.30
+FLOOR_IOU = 0.30
+
+
+def test_reference_resolves_to_the_packaged_bundle_and_its_hashes_check():
+    path = Path(resolve_bundle("reference"))
+    assert path == reference_bundle_dir() and resolve_bundle(None) == str(path)
+    bundle = Bundle.load(path)  # every file's sha256 against the manifest
+    manifest = json.loads((path / "manifest.json").read_text())
+    assert manifest["model_id"] == "reference_checkpoint"
+    assert bundle.path == path
+    assert resolve_bundle("/some/dir") == "/some/dir"
+
+
+def test_a_changed_byte_in_the_shipped_bundle_is_refused(tmp_path):
+    copy = tmp_path / "bundle"
+    shutil.copytree(reference_bundle_dir(), copy)
+    data = bytearray((copy / "vision.onnx").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (copy / "vision.onnx").write_bytes(bytes(data))
+    with pytest.raises(BundleError, match="sha256"):
+        Bundle.load(copy)
+
+
+def test_a_quick_eval_of_the_reference_model_stays_above_the_floor():
+    runtime = Runtime.load(resolve_bundle("reference"), threads=1, spin=False)
+    with Rig(runtime, EvalOptions(episodes=20, seed=0, camera_spec=REFERENCE_CAMERA_SPEC)) as rig:
+        summary = summarise(rig.run())
+    assert summary["parse_rate"] == 1.0
+    assert summary["cr_first"] >= FLOOR_CR, summary
+    assert summary["iou_hit"] >= FLOOR_IOU, summary
+
+
+def test_eval_defaults_to_the_reference_model_and_its_camera():
+    got = CliRunner().invoke(main, ["eval", "--episodes", "2", "--json"])
+    assert got.exit_code == 0, got.output
+    report = json.loads(got.output[got.output.index("{"):])
+    assert report["options"]["bundle"] == str(reference_bundle_dir())
+    assert report["options"]["camera"] == REFERENCE_CAMERA_SPEC
+
+
+@pytest.mark.slow
+def test_the_checkpoint_rebuilds_into_a_bundle_that_agrees_with_transformers(tmp_path):
+    pytest.importorskip("torch")
+    from export.onnx_export import parse_image_size
+    from export.stream_export import build_bundle_streamed
+    from export.verify import verify_bundle
+
+    manifest = json.loads((reference_bundle_dir() / "manifest.json").read_text())
+    size = parse_image_size(f"{manifest['image']['width']}x{manifest['image']['height']}")
+    out = tmp_path / "rebuilt"
+    build_bundle_streamed(CHECKPOINT, out, weights="int8", image_size=size)
+    report = verify_bundle(CHECKPOINT, out, n_prompts=8, steps=24, min_agreement=0.75)
+    assert report.passed, report.format()
+    shipped = json.loads((reference_bundle_dir() / "manifest.json").read_text())["files"]
+    rebuilt = json.loads((out / "manifest.json").read_text())["files"]
+    assert shipped["decoder.onnx"] == rebuilt["decoder.onnx"]  # the shipped graph is this checkpoint's
