@@ -51,7 +51,7 @@ def tiny(out: str, size: str, seed: int) -> None:
 
 
 WEIGHT_FORMATS = ("int8", "nbits8", "nbits4", "fp32")
-BUILD_TARGETS = ("cpu", "cuda", "openvino", "tensorrt")  # stream_export.TARGETS; tensorrt: refused
+BUILD_TARGETS = ("cpu", "cuda", "openvino", "tensorrt")  # stream_export.TARGETS
 TRACED_WEIGHTS = ("int8", "nbits8", "fp32")  # what export/quantize.py can do after a torch.onnx trace
 
 
@@ -82,7 +82,8 @@ def resolve_weights(weights: str | None, quantize: str | None, int8_method: str 
 @click.option("--out", required=True, type=click.Path(), help="Bundle directory to create.")
 @click.option("--weights", type=click.Choice(WEIGHT_FORMATS), default=None,
               help="Decoder linear layers: int8 (dynamic, MatMulInteger), nbits8/nbits4 (MatMulNBits 8/4-bit "
-                   "in blocks of --block-size) or fp32  [default: the target's: int8; nbits8 for cuda]")
+                   "in blocks of --block-size) or fp32  [default: the target's: int8; nbits8 for cuda; "
+                   "fp32 for tensorrt]")
 @click.option("--embed", type=click.Choice(["int4", "int8", "fp32"]), default=None,
               help="Embedding table [default: int4 for nbits4, int8 for int8/nbits8, fp32 for fp32; the "
                    "traced exporters: int8 or fp32 as the decoder].")
@@ -108,8 +109,9 @@ def resolve_weights(weights: str | None, quantize: str | None, int8_method: str 
                                       "(faster on CPU; docs/reference-model.md gives its cost in accuracy).")
 @click.option("--target", type=click.Choice(BUILD_TARGETS), default="cpu", show_default=True,
               help="The provider the bundle is for (docs/bundle.md, Targets): cpu and openvino take every "
-                   "--weights; cuda takes nbits8 (default), nbits4 or fp32 and --vision fp32; tensorrt is "
-                   "refused with what it needs. Recorded in the manifest; the runtime checks it.")
+                   "--weights; cuda takes nbits8 (default), nbits4 or fp32 and --vision fp32; tensorrt takes "
+                   "fp32 only (an fp16 engine at load) and records its shape profiles. Recorded in the "
+                   "manifest; the runtime checks it.")
 @click.option("--force", is_flag=True, help="Replace an existing bundle at --out.")
 @click.option("--threads", type=int, default=1, show_default=True, help="torch threads for the export.")
 def build(model_dir: str, out: str, weights: str | None, embed: str | None, block_size: int | None,

@@ -55,6 +55,8 @@ def _vision_int8(why: str) -> str:
             f"run on the CPU; use --vision fp32")
 
 
+_TRT_WEIGHTS = ("TensorRT's ONNX parser has no MatMulNBits, MatMulInteger or DynamicQuantizeLinear; it "
+                "takes --weights fp32 (the default for tensorrt), from which it builds an fp16 engine")
 TARGETS = {
     # CPU EP: every format has an MLAS kernel; int8 (DynamicQuantizeLinear + MatMulInteger, fused to
     # DynamicQuantizeMatMul) stays the default, as before targets.
@@ -72,24 +74,21 @@ TARGETS = {
                         "would run on the CPU; use --weights nbits8 (the default for cuda) or nbits4 "
                         "(MatMulNBits, CUDA kernels)",
         "vision int8": _vision_int8("and its patch Conv QLinearConv: the CUDA EP has neither")}),
+    # TensorRT's ONNX parser has no MatMulNBits, MatMulInteger or DynamicQuantizeLinear, and its int8 is
+    # symmetric (the int8/int4 tables' Gather + Cast is not its pattern): fp32 throughout, from which
+    # it builds an fp16 engine (trt_fp16_enable); the manifest holds its shape profiles.
+    "tensorrt": Target(("fp32",), embeds=("fp32",), visions=("fp32",), refused={
+        **{f"weights {w}": _TRT_WEIGHTS for w in ("int8", "nbits8", "nbits4")},
+        **{f"embed {e}": "TensorRT takes the fp32 table only; drop --embed" for e in ("int8", "int4")},
+        "vision int8": _vision_int8("TensorRT's parser has no com.microsoft op")}),
 }
-TENSORRT_REFUSAL = (
-    "--target tensorrt is not built yet: TensorRT's ONNX parser has no MatMulNBits, MatMulInteger or "
-    "DynamicQuantizeLinear (every quantized --weights of these writers), the fp32 graph it could parse "
-    "holds 4x the weight bytes, and the runtime passes no shape profiles for the decoder's dynamic "
-    "inputs (TensorRT would rebuild its engine at each new past length). It needs weight-only int4 as "
-    "DequantizeLinear (opset 21, blocked) + MatMul, fp16 activations, and min/opt/max profiles in the "
-    "manifest. Use --target cuda and --providers tensorrt,cuda: the TensorRT EP takes the subgraphs it "
-    "can, the CUDA EP the rest")
 
 
 def resolve_target(target: str, weights: str | None, embed: str | None, vision: str) -> tuple[str, str]:
     """(weights, embed) for `target`, defaults filled in; ExportError, one line naming the option and
     why, for a format the target's provider does not run natively (docs/bundle.md, "Targets")."""
-    if target == "tensorrt":
-        raise ExportError(TENSORRT_REFUSAL)
     if target not in TARGETS:
-        raise ExportError(f"target {target!r} is not one of {', '.join([*TARGETS, 'tensorrt'])}")
+        raise ExportError(f"target {target!r} is not one of {', '.join(TARGETS)}")
     t = TARGETS[target]
     weights = weights or t.weights[0]
     embed = embed or DEFAULT_EMBED.get(weights, "fp32")
@@ -114,6 +113,18 @@ def check_target_ops(directory: Path, target: str) -> None:
             ops = ", ".join(f"{n} {op}" for op, n in sorted(bad.items()))
             raise ExportError(f"{name} of the {target} bundle has ops its provider cannot run ({ops}); "
                               f"this is a writer bug: report it with the command line")
+
+
+def target_record(target: str, graphs: dict[str, Any], n_image_tokens: int) -> dict[str, Any]:
+    """The manifest's target fields: "target", and for tensorrt its engine settings (fp16) and the
+    shape profiles of every dynamic input (edge.inference.providers.tensorrt_profiles)."""
+    from edge.inference.providers import KV_MARGIN, tensorrt_profiles
+
+    if target != "tensorrt":
+        return {"target": target}
+    return {"target": target, "tensorrt": {
+        "fp16": True, "kv_capacity": n_image_tokens + KV_MARGIN,
+        "profiles": tensorrt_profiles(graphs, n_image_tokens)}}
 
 
 def quantization_record(weights: str, embed: str, block_size: int, lm_head: dict,
@@ -334,7 +345,7 @@ def _write_settings(tmp: Path, root: Path, tokenizer, vocabulary, settings, ids,
     fmt.write_manifest(tmp, {
         "model_id": root.resolve().name,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "target": target,
+        **target_record(target, graphs, settings.n_image_tokens),
         "quantization": quant,
         "versions": versions,
         "image": {**settings.to_dict(), "grid_thw": list(settings.grid_thw),

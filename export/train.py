@@ -306,6 +306,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     curriculum = Curriculum(default_settings(cfg.camera_spec))
     hidden = model.config.text_config.hidden_size
     head = aux_heads(cfg.aux, hidden, len(LABELS), encoder.grid)
+    if head is not None and state is not None and state.get("head") is not None:
+        for name in [n for n in head if not any(k.startswith(f"{n}.") for k in state["head"])]:
+            del head[name]  # a resumed run keeps the heads it started with (older runs had fewer)
     tap = None
     if head is not None:
         head.to(cfg.device)

@@ -123,15 +123,18 @@ def dense_losses(heads, seen: dict[str, Any], batch: dict[str, Any], image_mask)
     centre = torch.stack([(grid_col + 0.5) / cols, (grid_row + 0.5) / rows], -1).float()  # [B, N, 2]
     scale = boxes.new_tensor([cols, rows, cols, rows])
     offset = (boxes - centre.repeat(1, 1, 2)) * scale  # box edges from the token's centre, in tokens
-    out = {"vision": F.cross_entropy(heads["vision"](embeds).flatten(0, 1).float(), labels.flatten())
-                     + F.smooth_l1_loss(heads["offset"](embeds)[on_object].float(), offset[on_object],
-                                        beta=0.1),
+    out = {"vision": F.cross_entropy(heads["vision"](embeds).flatten(0, 1).float(), labels.flatten()),
            "position": (F.cross_entropy(heads["row"](inner).flatten(0, 1).float(), grid_row.flatten())
                         + F.cross_entropy(heads["col"](inner).flatten(0, 1).float(), grid_col.flatten())
-                        + F.cross_entropy(heads["label"](inner).flatten(0, 1).float(), labels.flatten())
-                        + 4 * F.smooth_l1_loss(heads["grid"](inner).float(), centre, beta=0.05)),
+                        + F.cross_entropy(heads["label"](inner).flatten(0, 1).float(), labels.flatten())),
            "box": 4 * F.smooth_l1_loss(heads["box"](inner)[on_object].float(), boxes[on_object],
                                        beta=0.05)}
+    if "offset" in heads:  # (a run resumed from before these heads existed goes on without them)
+        out["vision"] = out["vision"] + F.smooth_l1_loss(heads["offset"](embeds)[on_object].float(),
+                                                         offset[on_object], beta=0.1)
+    if "grid" in heads:
+        out["position"] = out["position"] + 4 * F.smooth_l1_loss(heads["grid"](inner).float(), centre,
+                                                                 beta=0.05)
     # Attention of the supervised head from each answer position to the image tokens.
     queries = batch["answer_queries"]  # [B, S] bool: positions that predict an answer token
     attn = seen["attn"][:, ATTENTION_HEAD]  # [B, S, S]
@@ -139,8 +142,9 @@ def dense_losses(heads, seen: dict[str, Any], batch: dict[str, Any], image_mask)
     image_attn = attn[image_mask[:, None, :].expand_as(attn)].view(b, attn.shape[1], n)
     mass = (image_attn * target[:, None, :]).sum(-1)  # [B, S]
     out["attention"] = -ATTENTION_WEIGHT * torch.log(mass[queries].float() + 1e-6).mean()
-    target_labels = batch["target_label"][:, None].expand(b, queries.shape[1])[queries]
-    out["query"] = F.cross_entropy(heads["query"](seen["in"][queries]).float(), target_labels)
+    if "query" in heads:
+        target_labels = batch["target_label"][:, None].expand(b, queries.shape[1])[queries]
+        out["query"] = F.cross_entropy(heads["query"](seen["in"][queries]).float(), target_labels)
     target_box = batch["target_box"][:, None, :].expand(b, queries.shape[1], 4)[queries]
     out["answer_box"] = 4 * F.smooth_l1_loss(heads["answer_box"](seen["out"][queries]).float(), target_box,
                                              beta=0.05)

@@ -25,6 +25,8 @@ refuses a bundle whose target does not list the first provider, and a non-cpu bu
 given; an explicit `cpu` first runs any bundle, with a warning. `TARGET_OPS` keeps, per target, the op
 types its provider has kernels for (CUDA_OPS, OPENVINO_OPS, TENSORRT_OPS): the export checks every
 graph it writes against them, and CI checks the bundles (`unsupported_ops(onnx_op_types(path), t)`).
+A `tensorrt` bundle's manifest holds its shape profiles (`tensorrt_profiles`); with TensorRT first,
+each graph's session gets them and fp16 as TensorRT options (`with_tensorrt_options`; the user's win).
 """
 
 from __future__ import annotations
@@ -318,6 +320,73 @@ def open_session(path: str | Path, specs: Sequence[ProviderSpec], make_options, 
     return _session(ort, path, make_options(), entries, strict=False), placement
 
 
+# ---------------------------------------------------------------------- TensorRT shape profiles
+TRT = "TensorrtExecutionProvider"
+# TensorRT builds one engine per graph for the shapes between its profile's min and max, tuned for
+# opt. The range is the runtime's: its KV arena holds n_image_tokens + KV_MARGIN positions
+# (runtime.py, Runtime.__init__) and a decision writes at most MAX_NEW_TOKENS (runtime.py). Opt is a
+# decode step (most decoder calls) after a prompt of the image and OPT_TEXT_TOKENS of text.
+KV_MARGIN, MAX_NEW_TOKENS, OPT_TEXT_TOKENS = 512, 128, 64
+PROFILE_KINDS = ("min", "opt", "max")
+
+
+def tensorrt_profiles(graphs: Mapping[str, Any], n_image_tokens: int) -> dict[str, dict[str, Any]]:
+    """TensorRT's min/opt/max shapes for every dynamic input (named dims in the manifest's `graphs`
+    record) of each graph: {file: {input: {"min": [...], "opt": [...], "max": [...]}}}.
+
+    batch 1; seq 1 .. capacity - MAX_NEW_TOKENS (the longest prompt + forced run the arena takes);
+    past 0 .. capacity - 1; past_plus_seq 1 .. capacity. Graphs with static inputs (vision) have none.
+    """
+    capacity = n_image_tokens + KV_MARGIN
+    opt_past = n_image_tokens + OPT_TEXT_TOKENS
+    dims = {"batch": (1, 1, 1), "seq": (1, 1, capacity - MAX_NEW_TOKENS),
+            "past": (0, opt_past, capacity - 1), "past_plus_seq": (1, opt_past + 1, capacity)}
+    out: dict[str, dict[str, Any]] = {}
+    for graph, record in graphs.items():
+        inputs = {}
+        for name, (_dtype, shape) in record.get("inputs", {}).items():
+            named = [d for d in shape if not isinstance(d, int)]
+            if not named:
+                continue
+            unknown = sorted(set(named) - set(dims))
+            if unknown:
+                raise ValueError(f"{graph}: input {name} has dims {unknown} with no TensorRT range (known: "
+                                 f"{', '.join(dims)}); the writer and tensorrt_profiles disagree")
+            inputs[name] = {kind: [d if isinstance(d, int) else dims[d][i] for d in shape]
+                            for i, kind in enumerate(PROFILE_KINDS)}
+        if inputs:
+            out[graph] = inputs
+    return out
+
+
+def tensorrt_options(manifest: Mapping[str, Any], graph: str) -> dict[str, str]:
+    """The TensorRT EP options of a tensorrt bundle's `graph` (file name), from its manifest record:
+    `trt_fp16_enable` (on unless the record says fp16 false) and, for a graph with dynamic inputs, the
+    profiles as `trt_profile_{min,opt,max}_shapes` ("name:1x2x3,name2:..."); {} without a record."""
+    record = manifest.get("tensorrt")
+    if not isinstance(record, Mapping):
+        return {}
+    opts = {"trt_fp16_enable": "1" if record.get("fp16", True) else "0"}
+    profile = record.get("profiles", {}).get(graph, {})
+    for kind in PROFILE_KINDS if profile else ():
+        opts[f"trt_profile_{kind}_shapes"] = ",".join(f"{name}:{'x'.join(str(d) for d in shapes[kind])}"
+                                                      for name, shapes in profile.items())
+    return opts
+
+
+def with_tensorrt_options(specs: Sequence[ProviderSpec], manifest: Mapping[str, Any], graph: str,
+                          ) -> tuple[ProviderSpec, ...]:
+    """`specs` with `tensorrt_options(manifest, graph)` added to the first provider's options when it
+    is TensorRT (options the user gave win; a cache path turns the engine cache on)."""
+    built = tensorrt_options(manifest, graph) if specs and specs[0].name == TRT else {}
+    if not built:
+        return tuple(specs)
+    merged = {**built, **specs[0].options}
+    if "trt_engine_cache_path" in merged:
+        merged.setdefault("trt_engine_cache_enable", "1")
+    return (ProviderSpec(TRT, merged), *specs[1:])
+
+
 # ---------------------------------------------------------------------- the CI check: op types
 # CUDA EP kernels (onnxruntime docs/OperatorKernels.md, CUDAExecutionProvider), kept by op type;
 # MatMulInteger is there for int8 x int8 only (DynamicQuantizeLinear, which feeds it uint8, is not).
@@ -343,7 +412,7 @@ com.microsoft:SkipSimplifiedLayerNormalization
 """.split())  # noqa: SIM905 (a table, kept readable)
 # TensorRT's ONNX parser (onnx-tensorrt docs/operators.md, the "Y" rows; LayerNormalization from 8.6).
 # Not there: DynamicQuantizeLinear, MatMulInteger, QLinearMatMul/Conv and every com.microsoft op
-# (MatMulNBits included), so no quantized bundle of today's writers is a TensorRT graph.
+# (MatMulNBits included), so the tensorrt target's weights are fp32 (TensorRT builds fp16 engines).
 TENSORRT_OPS = frozenset("""
 Abs Acos Acosh Add And ArgMax ArgMin Asin Asinh Atan Atanh AveragePool BatchNormalization Cast Ceil Celu
 Clip Concat Constant ConstantOfShape Conv ConvTranspose Cos Cosh CumSum DepthToSpace DequantizeLinear Div

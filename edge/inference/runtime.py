@@ -44,6 +44,7 @@ from edge.inference.providers import (
     check_target,
     open_session,
     parse_providers,
+    with_tensorrt_options,
 )
 
 ACTION_SOURCES = ("model", "geometry", "check")
@@ -272,8 +273,9 @@ class Runtime:
         for key, path in (("vision", bundle.vision_path), ("embed", bundle.embed_path),
                           ("decoder", bundle.decoder_path)):
             try:
+                graph_specs = with_tensorrt_options(specs, bundle.manifest, path.name)  # profiles, fp16
                 sessions[key], placed = open_session(
-                    path, specs, lambda: session_options(threads, inter_threads, spin), key)
+                    path, graph_specs, lambda: session_options(threads, inter_threads, spin), key)
             except ProviderError:
                 raise
             except Exception as exc:  # ORT raises its own exception types; name the file

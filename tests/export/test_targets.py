@@ -1,7 +1,8 @@
 """`eyevla-export build --target` (issue 16): each target's bundle holds only ops its provider runs
 (the kept kernel lists of edge.inference.providers), a format the target cannot run is refused in one
-line, the manifest names the target, the runtime refuses a cuda bundle on the implicit CPU default but
-runs it on an explicit `--providers cpu`, where its tokens agree with the CPU bundles'."""
+line, the manifest names the target (a tensorrt one also its shape profiles, which the runtime passes
+to TensorRT), the runtime refuses a cuda bundle on the implicit CPU default but runs it on an
+explicit `--providers cpu`, where its tokens agree with the CPU bundles'."""
 
 from __future__ import annotations
 
@@ -34,7 +35,8 @@ def bundles(tiny_checkpoint, tmp_path_factory):
     root = tmp_path_factory.mktemp("targets")
     out = {}
     builds = {"cuda": ["--target", "cuda"], "cuda-nbits4": ["--target", "cuda", "--weights", "nbits4"],
-              "openvino": ["--target", "openvino"], "cpu-int8": [], "cpu-fp32": ["--weights", "fp32"]}
+              "openvino": ["--target", "openvino"], "tensorrt": ["--target", "tensorrt"], "cpu-int8": [],
+              "cpu-fp32": ["--weights", "fp32"]}
     for name, extra in builds.items():
         res = _build(tiny_checkpoint, root / name, *extra)
         assert res.exit_code == 0, res.output
@@ -66,14 +68,84 @@ def test_an_openvino_bundle_holds_only_openvino_ops_and_loads_on_the_cpu_quietly
     assert not [r for r in caplog.records if "target_mismatch" in r.getMessage()]
 
 
-def test_tensorrt_could_parse_only_the_fp32_graphs(bundles):
-    """Why --target tensorrt is refused: every quantized decoder holds ops TensorRT's parser lacks."""
+def test_tensorrt_parses_only_the_fp32_graphs(bundles):
+    """Why the tensorrt target is fp32: every quantized decoder holds ops TensorRT's parser lacks."""
     for graph in GRAPHS:
         assert unsupported_ops(onnx_op_types(bundles["cpu-fp32"] / graph), "tensorrt") == {}, graph
     assert set(unsupported_ops(onnx_op_types(bundles["cpu-int8"] / fmt.DECODER), "tensorrt")) == {
         "DynamicQuantizeLinear", "MatMulInteger"}
     assert set(unsupported_ops(onnx_op_types(bundles["cuda"] / fmt.DECODER), "tensorrt")) == {
         "com.microsoft:MatMulNBits"}
+
+
+# The tiny bundle (112x112): 16 image tokens, so the runtime's KV arena is 16 + 512 = 528 positions;
+# a prefill takes up to 528 - 128 (the longest output) = 400; opt is a decode step after 16 + 64.
+KV = "past_key_values.{}.{}:1x2x{}x16"  # 2 kv heads, head_dim 16
+PASTS = [(i, kv) for i in range(2) for kv in ("key", "value")]
+TINY_TRT_OPTIONS = {
+    fmt.VISION: {"trt_fp16_enable": "1"},  # a static shape: no profile
+    fmt.EMBED: {"trt_fp16_enable": "1", "trt_profile_min_shapes": "input_ids:1x1",
+                "trt_profile_opt_shapes": "input_ids:1x1", "trt_profile_max_shapes": "input_ids:1x400"},
+    fmt.DECODER: {"trt_fp16_enable": "1", **{
+        f"trt_profile_{kind}_shapes": ",".join([f"inputs_embeds:1x{seq}x64", f"attention_mask:1x{total}",
+                                                f"position_ids:3x1x{seq}",
+                                                *(KV.format(i, kv, past) for i, kv in PASTS)])
+        for kind, seq, past, total in (("min", 1, 0, 1), ("opt", 1, 80, 81), ("max", 400, 527, 528))}},
+}
+
+
+def test_a_tensorrt_bundle_is_fp32_tensorrt_ops_with_the_profiles_of_the_runtime(bundles):
+    from edge.inference.providers import tensorrt_options
+
+    path = bundles["tensorrt"]
+    bundle = fmt.Bundle.load(path)
+    manifest = bundle.manifest
+    assert manifest["target"] == "tensorrt" and manifest["tensorrt"]["fp16"] is True
+    quant = manifest["quantization"]
+    assert (quant["weight_format"], quant["embed_format"], quant["vision"]) == ("fp32", "fp32", "fp32")
+    for graph in GRAPHS:
+        assert unsupported_ops(onnx_op_types(path / graph), "tensorrt") == {}, graph
+        assert tensorrt_options(manifest, graph) == TINY_TRT_OPTIONS[graph], graph
+    # ORT's TensorRT EP wants a profile for every dynamic input, and only those: read them from the files
+    import onnxruntime as ort
+
+    for graph in GRAPHS:
+        inputs = ort.InferenceSession(str(path / graph), providers=["CPUExecutionProvider"]).get_inputs()
+        dynamic = {i.name for i in inputs if not all(isinstance(d, int) for d in i.shape)}
+        assert set(manifest["tensorrt"]["profiles"].get(graph, {})) == dynamic, graph
+    # the profile's range is the runtime's KV arena (Runtime.__init__'s capacity), on the CPU on request
+    from edge.inference import providers
+    from edge.inference import runtime as rt_module
+
+    assert providers.MAX_NEW_TOKENS == rt_module.MAX_NEW_TOKENS
+    runtime = Runtime.load(path, threads=1, providers="cpu")
+    assert runtime._decoder.capacity == manifest["tensorrt"]["kv_capacity"] == 528
+    assert runtime.decide(np.zeros((112, 112, 3), np.uint8), "Look at the red cup.").tokens
+
+
+def test_the_runtime_gives_each_graph_its_tensorrt_options_under_the_users(bundles, monkeypatch):
+    """Runtime.load with TensorRT first: each graph's session is asked for with its profiles and fp16
+    (this CPU wheel has no TensorRT EP: the sessions are opened on the CPU, the asked specs recorded)."""
+    from edge.inference import runtime as rt_module
+
+    asked = {}
+    real_open = rt_module.open_session
+
+    def recording_open(path, specs, make_options, graph):
+        asked[Path(path).name] = [(s.name, dict(s.options)) for s in specs]
+        return real_open(path, (), make_options, graph)
+
+    monkeypatch.setattr(rt_module, "check_available", lambda specs, available: None)
+    monkeypatch.setattr(rt_module, "open_session", recording_open)
+    Runtime.load(bundles["tensorrt"], threads=1, providers="tensorrt:fp16=0;cache=/tmp/trt,cuda")
+    for graph in GRAPHS:
+        (trt, options), cuda = asked[graph]
+        assert trt == "TensorrtExecutionProvider" and cuda == ("CUDAExecutionProvider", {})
+        assert options == {**TINY_TRT_OPTIONS[graph], "trt_fp16_enable": "0",  # the user's fp16=0 wins
+                           "trt_engine_cache_path": "/tmp/trt", "trt_engine_cache_enable": "1"}, graph
+    asked.clear()
+    Runtime.load(bundles["cuda"], threads=1, providers="tensorrt,cuda")  # no profiles in a cuda bundle
+    assert all(a[0] == ("TensorrtExecutionProvider", {}) for a in asked.values()), asked
 
 
 @pytest.mark.parametrize(("extra", "message"), [
@@ -83,8 +155,11 @@ def test_tensorrt_could_parse_only_the_fp32_graphs(bundles):
     (["--target", "cuda", "--vision", "int8"], "--target cuda does not take --vision int8: the static int8 "
                                                "vision graph's linear layers are com.microsoft QGemm"),
     (["--target", "openvino", "--vision", "int8"], "QGemm (not in the OpenVINO EP's op list)"),
-    (["--target", "tensorrt"], "--target tensorrt is not built yet: TensorRT's ONNX parser has no "
-                               "MatMulNBits"),
+    (["--target", "tensorrt", "--weights", "nbits4"], "--target tensorrt does not take --weights nbits4: "
+                                                      "TensorRT's ONNX parser has no MatMulNBits"),
+    (["--target", "tensorrt", "--quantize", "int8"], "--target tensorrt does not take --weights int8"),
+    (["--target", "tensorrt", "--embed", "int8"], "--target tensorrt does not take --embed int8"),
+    (["--target", "tensorrt", "--vision", "int8"], "--target tensorrt does not take --vision int8"),
     (["--target", "cuda", "--exporter", "torchscript", "--weights", "fp32"],
      "--target cuda needs the streamed exporter"),
 ])

@@ -228,3 +228,35 @@ def test_the_tensorrt_and_openvino_lists_and_constants():
                                                 "com.microsoft:MatMulNBits": 1, "com.microsoft:QGemm": 1}
     assert unsupported_ops(ops, "openvino") == {"com.microsoft:QGemm": 1}
     assert unsupported_ops(ops, "cuda") == {"DynamicQuantizeLinear": 1, "com.microsoft:QGemm": 1}
+
+
+def test_tensorrt_profiles_and_options_from_a_hand_made_graph_record():
+    from edge.inference.providers import tensorrt_options, tensorrt_profiles, with_tensorrt_options
+
+    graphs = {"vision.onnx": {"inputs": {"pixel_values": ["float32", [64, 1176]]}},
+              "decoder.onnx": {"inputs": {"attention_mask": ["int64", ["batch", "past_plus_seq"]],
+                                          "past_key_values.0.key": ["float32", ["batch", 4, "past", 8]]}}}
+    profiles = tensorrt_profiles(graphs, n_image_tokens=100)  # arena 612; opt: a step after 164
+    assert profiles == {"decoder.onnx": {
+        "attention_mask": {"min": [1, 1], "opt": [1, 165], "max": [1, 612]},
+        "past_key_values.0.key": {"min": [1, 4, 0, 8], "opt": [1, 4, 164, 8], "max": [1, 4, 611, 8]}}}
+    manifest = {"target": "tensorrt", "tensorrt": {"fp16": True, "profiles": profiles}}
+    assert tensorrt_options(manifest, "decoder.onnx") == {
+        "trt_fp16_enable": "1",
+        "trt_profile_min_shapes": "attention_mask:1x1,past_key_values.0.key:1x4x0x8",
+        "trt_profile_opt_shapes": "attention_mask:1x165,past_key_values.0.key:1x4x164x8",
+        "trt_profile_max_shapes": "attention_mask:1x612,past_key_values.0.key:1x4x611x8"}
+    assert tensorrt_options(manifest, "vision.onnx") == {"trt_fp16_enable": "1"}
+    assert tensorrt_options({"target": "cuda"}, "decoder.onnx") == {}
+    # onnxruntime's own (name, options) form: the user's options win, a cache path enables the cache
+    specs = parse_providers([("TensorrtExecutionProvider", {"trt_profile_max_shapes": "mine",
+                                                            "trt_engine_cache_path": "/c"}), "cuda"])
+    got = with_tensorrt_options(specs, manifest, "decoder.onnx")
+    assert got[0].options["trt_profile_max_shapes"] == "mine"
+    assert got[0].options["trt_engine_cache_enable"] == "1"
+    assert got[0].options["trt_profile_min_shapes"] == "attention_mask:1x1,past_key_values.0.key:1x4x0x8"
+    assert got[1:] == specs[1:]
+    cuda_first = parse_providers("cuda,tensorrt")  # TensorRT not first: nothing added
+    assert with_tensorrt_options(cuda_first, manifest, "decoder.onnx") == cuda_first
+    with pytest.raises(ValueError, match=r"decoder\.onnx: input x has dims \['window'\] with no TensorRT"):
+        tensorrt_profiles({"decoder.onnx": {"inputs": {"x": ["float32", ["batch", "window"]]}}}, 16)
