@@ -54,8 +54,9 @@ def calibration_frames(preprocess: Any, count: int = 16, seed: int = 0,
     if count < 1:
         raise VisionQuantError(f"count = {count}: calibration needs at least 1 frame (16 is a good start)")
     w, h = frame_size or (preprocess.width, preprocess.height)
-    settings = EpisodeSettings.from_spec(f"{camera_spec or REFERENCE_CAMERA_SPEC}&w={w}&h={h}&hfov=58",
-                                         split="train")
+    spec = camera_spec or REFERENCE_CAMERA_SPEC
+    spec += ("&" if "?" in spec else "?") + f"w={w}&h={h}&hfov=58"
+    settings = EpisodeSettings.from_spec(spec, split="train")
     return [prepare_image(ep.start_frame(), preprocess).pixel_values
             for ep in make_episodes(seed=seed, count=count, settings=settings)]
 

@@ -27,7 +27,9 @@ MAX_BOUND = 0.10
 @pytest.fixture(scope="module")
 def frames(tiny_bundle_fp32):
     pre = Bundle.load(tiny_bundle_fp32, verify_hashes=False).preprocess
-    return calibration_frames(pre, count=16), calibration_frames(pre, count=2, seed=7)
+    textured = "sim:generate"  # the scenes the bounds above were measured on (random weights)
+    return (calibration_frames(pre, count=16, camera_spec=textured),
+            calibration_frames(pre, count=2, seed=7, camera_spec=textured))
 
 
 def _features(path, inputs):

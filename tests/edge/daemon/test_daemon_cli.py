@@ -25,7 +25,7 @@ def test_demo_prints_each_look_and_saves_frames(tmp_path, tiny_bundle_int8):
     for i in (1, 2):
         for name in ("before", "after"):
             img = cv2.imread(str(out / f"look{i}-{name}.jpg"))
-            assert img is not None and img.shape == (336, 448, 3)
+            assert img is not None and img.shape == (480, 640, 3)  # the reference camera
 
 
 def test_look_client_and_its_errors(tmp_path, tiny_bundle_int8):
