@@ -248,9 +248,11 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
               help="tiny: the test checkpoint's shape; reference: ~3M parameters (vision 4x128, LM 4x192).")
 @click.option("--batch", type=click.IntRange(1), default=16, show_default=True)
 @click.option("--lr", type=float, default=1e-3, show_default=True, help="AdamW peak learning rate.")
-@click.option("--aux", type=click.Choice(["dense", "pointer", "none"]), default="dense", show_default=True,
+@click.option("--aux", type=click.Choice(["dense", "dense+query", "pointer", "none"]), default="dense",
+              show_default=True,
               help="dense: supervise the LM's retrieval of the target (token classes, positions and "
-                   "boxes, one attention head on the target, the retrieved box); pointer: a side head at "
+                   "boxes, one attention head on the target, the retrieved box); dense+query: also the "
+                   "query's label, box offsets, a linear grid code; pointer: a side head at "
                    "<|box_start|> picks the target's centre token; none: the answer loss alone.")
 @click.option("--aux-layer", type=int, default=None,
               help="dense: the LM layer whose retrieval is supervised  [default: the middle one]")

@@ -31,7 +31,15 @@ import numpy as np
 
 from edge.sim.scene import LABELS
 from export.progress import format_seconds
-from export.train_aux import AUX_LOSSES, LayerTap, aux_heads, dense_losses, pointer_loss, retrieval_layer
+from export.train_aux import (
+    ATTENTION_WEIGHT,
+    AUX_LOSSES,
+    LayerTap,
+    aux_heads,
+    dense_losses,
+    pointer_loss,
+    retrieval_layer,
+)
 from export.train_data import (
     DEFAULT_CAMERA_SPEC,
     DEFAULT_IMAGE_SIZE,
@@ -168,8 +176,8 @@ def losses(model, heads, batch: dict[str, Any], image_pad_id: int, aux: str,
     image_mask = batch["input_ids"] == image_pad_id
     if aux == "pointer":
         out["pointer"] = pointer_loss(heads, hidden, batch, image_mask)
-    elif aux == "dense":
-        out.update(dense_losses(heads, tap.seen, batch, image_mask))
+    elif aux in ATTENTION_WEIGHT:  # dense, dense+query
+        out.update(dense_losses(heads, tap.seen, batch, image_mask, ATTENTION_WEIGHT[aux]))
     return out
 
 
@@ -312,7 +320,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     tap = None
     if head is not None:
         head.to(cfg.device)
-    if cfg.aux == "dense":
+    if cfg.aux in ATTENTION_WEIGHT:
         layers = model.config.text_config.num_hidden_layers
         k = retrieval_layer(layers) if cfg.aux_layer is None else cfg.aux_layer
         if not 0 < k < layers:

@@ -15,21 +15,23 @@ in the resume state, never in the checkpoint), so the exported model is plain Qw
   * *position*: the image tokens' hidden state entering layer k gives their grid row and column, as
     classes and as a linear code (the LM can learn it in layers 0..k-1 from the M-RoPE offset to
     `<|vision_start|>`), and the absolute box of the object they lie on (= position + offset);
-  * *query*: the answer positions' hidden state entering layer k names the target's label (read from
-    the instruction), so the supervised head has something to match the image tokens' labels with;
   * *attention*: one head of layer k, at every answer position, puts its attention mass on the
-    target's tokens (the retrieval itself, not a side head; weighted `ATTENTION_WEIGHT`);
+    target's tokens (the retrieval itself, not a side head);
   * *answer box*: the hidden state leaving layer k, at those positions, gives the target's box, so the
     retrieved box reaches the layers that write the digits.
+- `dense+query`: `dense`, plus the *query* (the answer positions entering layer k name the target's
+  label, read from the instruction), the vision tokens' box *offsets* from their own centre, a linear
+  *grid* code, and the attention part weighted 2. Measured no better in its first 27 minutes
+  (docs/reference-model.md); kept so that run can be repeated.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-AUX_LOSSES = ("none", "pointer", "dense")
+AUX_LOSSES = ("none", "pointer", "dense", "dense+query")
 ATTENTION_HEAD = 0  # the supervised head of layer k
-ATTENTION_WEIGHT = 2.0
+ATTENTION_WEIGHT = {"dense": 1.0, "dense+query": 2.0}
 
 
 def _torch():
@@ -46,11 +48,14 @@ def aux_heads(aux: str, hidden: int, n_labels: int, grid: tuple[int, int]):
     if aux == "pointer":
         return nn.ModuleDict({"q": nn.Linear(hidden, 64), "k": nn.Linear(hidden, 64)})
     rows, cols = grid
-    return nn.ModuleDict({"vision": nn.Linear(hidden, n_labels + 1), "label": nn.Linear(hidden, n_labels + 1),
-                          "row": nn.Linear(hidden, rows), "col": nn.Linear(hidden, cols),
-                          "box": nn.Linear(hidden, 4), "answer_box": nn.Linear(hidden, 4),
-                          "query": nn.Linear(hidden, n_labels + 1), "offset": nn.Linear(hidden, 4),
-                          "grid": nn.Linear(hidden, 2)})
+    classes = n_labels + 1  # background + the labels
+    heads = nn.ModuleDict({"vision": nn.Linear(hidden, classes), "label": nn.Linear(hidden, classes),
+                           "row": nn.Linear(hidden, rows), "col": nn.Linear(hidden, cols),
+                           "box": nn.Linear(hidden, 4), "answer_box": nn.Linear(hidden, 4)})
+    if aux == "dense+query":
+        heads.update({"query": nn.Linear(hidden, classes), "offset": nn.Linear(hidden, 4),
+                      "grid": nn.Linear(hidden, 2)})
+    return heads
 
 
 def retrieval_layer(num_layers: int) -> int:
@@ -106,8 +111,10 @@ def pointer_loss(head, hidden, batch: dict[str, Any], image_mask) -> Any:
     return F.cross_entropy(scores.float(), batch["pointer"])
 
 
-def dense_losses(heads, seen: dict[str, Any], batch: dict[str, Any], image_mask) -> dict[str, Any]:
-    """The dense parts (see the module doc), each a scalar; `seen` is a `LayerTap`'s capture."""
+def dense_losses(heads, seen: dict[str, Any], batch: dict[str, Any], image_mask,
+                 attention_weight: float = 1.0) -> dict[str, Any]:
+    """The dense parts (see the module doc), each a scalar; `seen` is a `LayerTap`'s capture. The
+    dense+query parts are added where `heads` has their heads."""
     torch = _torch()
     F = torch.nn.functional
     b = image_mask.shape[0]
@@ -129,7 +136,7 @@ def dense_losses(heads, seen: dict[str, Any], batch: dict[str, Any], image_mask)
                         + F.cross_entropy(heads["label"](inner).flatten(0, 1).float(), labels.flatten())),
            "box": 4 * F.smooth_l1_loss(heads["box"](inner)[on_object].float(), boxes[on_object],
                                        beta=0.05)}
-    if "offset" in heads:  # (a run resumed from before these heads existed goes on without them)
+    if "offset" in heads:
         out["vision"] = out["vision"] + F.smooth_l1_loss(heads["offset"](embeds)[on_object].float(),
                                                          offset[on_object], beta=0.1)
     if "grid" in heads:
@@ -141,7 +148,7 @@ def dense_losses(heads, seen: dict[str, Any], batch: dict[str, Any], image_mask)
     target = (labels == batch["target_label"][:, None])  # [B, N]
     image_attn = attn[image_mask[:, None, :].expand_as(attn)].view(b, attn.shape[1], n)
     mass = (image_attn * target[:, None, :]).sum(-1)  # [B, S]
-    out["attention"] = -ATTENTION_WEIGHT * torch.log(mass[queries].float() + 1e-6).mean()
+    out["attention"] = -attention_weight * torch.log(mass[queries].float() + 1e-6).mean()
     if "query" in heads:
         target_labels = batch["target_label"][:, None].expand(b, queries.shape[1])[queries]
         out["query"] = F.cross_entropy(heads["query"](seen["in"][queries]).float(), target_labels)

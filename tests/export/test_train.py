@@ -98,26 +98,26 @@ def test_dense_targets_label_each_token_with_the_object_over_it(encoder, curricu
 
 
 @pytest.mark.parametrize("aux, parts", [("pointer", ("pointer",)),
-                                        ("dense", ("vision", "position", "box", "query", "attention",
-                                                   "answer_box"))])
+                                        ("dense", ("vision", "position", "box", "attention", "answer_box")),
+                                        ("dense+query", ("vision", "position", "box", "query", "attention",
+                                                         "answer_box"))])
 def test_loss_falls_on_a_fixed_batch(encoder, curriculum, aux, parts):
     import torch
 
     from edge.sim.scene import LABELS
     from export.train import build_model, collate, losses
     from export.train_aux import LayerTap, aux_heads, retrieval_layer
+    from export.train_data import SampleStream
 
     torch.set_num_threads(1)  # two threads on a busy 2-core machine crawl
     torch.manual_seed(0)
     model = build_model("tiny", encoder.tokenizer, seed=0).train()
     head = aux_heads(aux, model.config.text_config.hidden_size, len(LABELS), encoder.grid)
     tap = None
-    if aux == "dense":
+    if aux.startswith("dense"):
         tap = LayerTap(model, retrieval_layer(model.config.text_config.num_hidden_layers))
         tap.first(model)
     pad = encoder.token_ids["<|image_pad|>"]
-    from export.train_data import SampleStream
-
     batch = collate(SampleStream(encoder, curriculum, seed=1).batch(4, 0.9),
                     encoder.tokenizer.pad_token_id, pad, "cpu")
     opt = torch.optim.AdamW([*model.parameters(), *head.parameters()], lr=3e-3)
