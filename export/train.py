@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from edge.eval.score import iou
 from edge.sim.scene import LABELS
 from export.progress import format_seconds
 from export.train_aux import (
@@ -49,7 +50,6 @@ from export.train_data import (
     SampleStream,
     default_settings,
     eval_samples,
-    iou,
 )
 
 SIZES = ("tiny", "reference")

@@ -281,15 +281,6 @@ def _overlaps(box: Sequence[float], frame_size: tuple[int, int]) -> bool:
     return box[2] > 0 and box[3] > 0 and box[0] < frame_size[0] and box[1] < frame_size[1]
 
 
-def iou(a: Sequence[float], b: Sequence[float]) -> float:
-    """Intersection over union of two (x1, y1, x2, y2) boxes."""
-    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = iw * ih
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
 def default_settings(camera_spec: str = DEFAULT_CAMERA_SPEC, *,
                      episodes_per_scene: int = 8) -> EpisodeSettings:
     """The train split's base settings from a virtual-camera template (appearance scenes by default)."""

@@ -137,11 +137,12 @@ class DecoderRunner:
         _bind(b, "position_ids", positions)
         _bind(b, "hidden_states", self._hidden, output=True)
         if self.resident:
-            kv = [1, self.kv_heads, 0, self.head_dim]
+            past_shape = [1, self.kv_heads, past, self.head_dim]
+            present_shape = [1, self.kv_heads, total, self.head_dim]
             for j, (past_name, present_name) in enumerate(zip(self.past_names, self.present_names,
                                                               strict=True)):
-                self._device.bind(b, past_name, side, j, [*kv[:2], past, kv[3]], output=False)
-                self._device.bind(b, present_name, 1 - side, j, [*kv[:2], total, kv[3]], output=True)
+                self._device.bind(b, past_name, side, j, past_shape, output=False)
+                self._device.bind(b, present_name, 1 - side, j, present_shape, output=True)
         else:
             for j, name in enumerate(self.past_names):
                 _bind(b, name, self._kv(side, j, past))

@@ -21,8 +21,9 @@ from edge.inference.runtime import Runtime
 ROOT = Path(__file__).resolve().parents[2]
 CHECKPOINT = ROOT / "export" / "reference_checkpoint"
 # On these 20 episodes (deterministic for a given bundle) the shipped model measured IoU > 0.5 on 25%,
-# mean IoU 0.169 and tilt MAE 8.3° (docs/reference-model.md has the 200-episode table); an untrained
-# bundle of the same shape measured 0%, 0.015 and 11.3°. The floors sit between, well under the model.
+# mean IoU 0.169 and tilt MAE 8.3° (docs/reference-model.md has the 200-episode table); an early
+# checkpoint of another run that did not ground yet (run D, step ~900) measured tilt MAE 11.3° on
+# them, and 0% IoU > 0.5 with mean IoU 0.015 on the first 10. The floors sit between.
 FLOOR_IOU_HIT = 0.10
 FLOOR_IOU_MEAN = 0.08
 CEILING_TILT_MAE = 10.0
