@@ -18,20 +18,20 @@ pytest.importorskip("torch")
 @pytest.fixture(scope="module")
 def encoder():
     from export.tiny import build_tokenizer
-    from export.train_data import SampleEncoder
+    from export.train.data import SampleEncoder
 
     return SampleEncoder(build_tokenizer(), (224, 168))
 
 
 @pytest.fixture(scope="module")
 def curriculum():
-    from export.train_data import Curriculum, default_settings
+    from export.train.data import Curriculum, default_settings
 
     return Curriculum(default_settings())
 
 
 def test_train_and_eval_samples_come_from_disjoint_splits(encoder, curriculum):
-    from export.train_data import SampleStream, eval_samples
+    from export.train.data import SampleStream, eval_samples
 
     train = SampleStream(encoder, curriculum, seed=0).batch(6, progress=0.9)
     held_out = eval_samples(encoder, curriculum.final, 6, seed=0)
@@ -45,7 +45,7 @@ def test_train_and_eval_samples_come_from_disjoint_splits(encoder, curriculum):
 
 
 def test_answer_is_the_grammars_box_and_the_truth_action(encoder, curriculum):
-    from export.train_data import SampleStream
+    from export.train.data import SampleStream
 
     for s in SampleStream(encoder, curriculum, seed=3).batch(4, progress=0.0):
         answer = s.input_ids[s.answer_start:].tolist()
@@ -64,7 +64,7 @@ def test_answer_is_the_grammars_box_and_the_truth_action(encoder, curriculum):
 
 def test_training_pixels_are_exactly_the_runtimes(encoder, curriculum):
     from edge.inference.preprocess import prepare_image
-    from export.train_data import SampleStream
+    from export.train.data import SampleStream
 
     for s in SampleStream(encoder, curriculum, seed=4).batch(3, progress=0.9):
         runtime = prepare_image(s.episode.start_frame(), encoder.image)  # what the device feeds vision
@@ -81,7 +81,7 @@ def test_curriculum_goes_from_one_whole_object_to_many_partly_visible(curriculum
 
 def test_dense_targets_label_each_token_with_the_object_over_it(encoder, curriculum):
     from edge.sim.scene import LABELS
-    from export.train_data import SampleStream
+    from export.train.data import SampleStream
 
     for s in SampleStream(encoder, curriculum, seed=2).batch(6, progress=0.5):  # 3 objects a scene
         assert s.token_labels.shape == (48,) and s.token_boxes.shape == (48, 4)
@@ -105,9 +105,9 @@ def test_loss_falls_on_a_fixed_batch(encoder, curriculum, aux, parts):
     import torch
 
     from edge.sim.scene import LABELS
-    from export.train import build_model, collate, losses
-    from export.train_aux import LayerTap, aux_heads, retrieval_layer
-    from export.train_data import SampleStream
+    from export.train.auxiliary import LayerTap, aux_heads, retrieval_layer
+    from export.train.data import SampleStream
+    from export.train.run import build_model, collate, losses
 
     torch.set_num_threads(1)  # two threads on a busy 2-core machine crawl
     torch.manual_seed(0)
@@ -188,6 +188,43 @@ def test_run_writes_log_curve_and_eval(trained):
     assert saved["eval"] and saved["eval"][-1]["step"] == 4 and saved["eval"][-1]["n"] == 2
     assert 0.0 <= saved["eval"][-1]["parse"] <= 1.0 and "iou50" in saved["eval"][-1]
     assert saved["config"]["size"] == "tiny" and len(saved["train"]) == 4
+
+
+def test_a_run_from_trained_weights_trains_its_heads_first_and_resumes_from_its_packed_state(tmp_path,
+                                                                                            trained):
+    from safetensors.numpy import load_file
+
+    from export.train import train
+    from export.train.curve import plot, series
+    from export.train.state import pack, warm_start
+
+    checkpoint, first = trained
+    warm = warm_start(checkpoint, tmp_path / "warm", heads_first=2)
+    log = train(_config(warm, steps=2, eval_count=2), resume=True, say=lambda _line: None)
+    before, after = load_file(checkpoint / "model.safetensors"), load_file(warm / "model.safetensors")
+    assert all(np.array_equal(before[k], after[k]) for k in before)  # only the new heads trained
+    assert [e["step"] for e in log["eval"]] == [0, 2]  # where it starts, and at its end
+    assert log["train"][0]["samples"] > first["train"][-1]["samples"]  # data after what it saw
+    assert log["config"]["stages"] == "final" and log["history"][0]["eval"] == first["eval"]
+    packed = pack(warm, tmp_path / "packed")
+    assert (packed / "model.safetensors").is_file() and not (packed / "best").exists()
+    resumed = train(_config(packed, steps=3, eval_count=2), resume=True, say=lambda _line: None)
+    assert [e["step"] for e in resumed["train"]] == [1, 2, 3]  # the log appends across sittings
+    assert [r["start_step"] for r in resumed["runs"]] == [0, 2] and "cpu" in resumed["runs"][0]
+    runs = series(resumed)
+    assert len(runs) == 2 and runs[1]["cr1"][-1] is not None
+    assert runs[1]["samples"][-1] > runs[1]["samples"][0] == runs[0]["samples"][-1]  # it goes on
+    assert plot(resumed, tmp_path / "curve.png").stat().st_size > 1000
+
+
+def test_the_in_run_completion_check_is_the_criterion_at_the_truth(curriculum):
+    from edge.actions import Action
+    from edge.sim.episodes import make_episode
+    from export.train.run import completes
+
+    episode = make_episode(0, 0, dataclasses.replace(curriculum.final, split="eval"))
+    assert completes(episode, episode.truth_action)
+    assert not completes(episode, Action(90.0, 0.0, 0.0))
 
 
 @pytest.mark.slow

@@ -2,8 +2,8 @@
 
 The model is `Qwen2_5_VLForConditionalGeneration` with `export.tiny`'s tokenizer (Qwen's specials + the
 43 action tokens) and config builder (`--size tiny`, or `reference`: the notes' prototype-B shape,
-~3M parameters). Samples come from `export.train_data` (train split, curriculum); the loss is the
-answer tokens' cross-entropy, plus an auxiliary loss (`export.train_aux`): `dense` (the default)
+~3M parameters). Samples come from `export.train.data` (train split, curriculum); the loss is the
+answer tokens' cross-entropy, plus an auxiliary loss (`export.train.auxiliary`): `dense` (the default)
 supervises the LM's own retrieval of the target (image-token classes, grid positions and boxes, one
 attention head's mass on the target, the retrieved box), `pointer` a side head's pick of the target's
 centre token at `<|box_start|>` (REFERENCE-MODEL-NOTES.md: supervise the language model's choice).
@@ -12,15 +12,22 @@ centre token at `<|box_start|>` (REFERENCE-MODEL-NOTES.md: supervise the languag
 safetensors, tokenizer, preprocessor_config.json), written every `checkpoint_s` and at the end, with
 `train-state.pt` (optimizer, step, data position, auxiliary heads) for `--resume`, `train-log.json` and
 `loss.png`. A held-out eval (eval-split episodes, grammar-constrained greedy decoding with
-`export.verify.torch_greedy`) runs every `eval_s` and at the end.
+`export.verify.torch_greedy`: IoU > 0.5, the decoded action's errors and its completion) runs every
+`eval_s` and at the end. `train-log.json` appends across resumes: every logged step and eval, and one
+`runs` entry per sitting (when, the CPU, threads, the step and samples it started from); a run started
+from a shipped checkpoint (`export.train.state.warm_start`) keeps that checkpoint's own log under
+`history`. SIGTERM or SIGINT stop the loop after the current step, with a last eval and checkpoint.
 """
 
 from __future__ import annotations
 
 import copy
+import datetime
 import json
 import math
+import platform
 import shutil
+import signal
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -30,9 +37,10 @@ from typing import Any
 import numpy as np
 
 from edge.eval.score import iou
+from edge.sim.episodes import Episode
 from edge.sim.scene import LABELS
 from export.progress import format_seconds
-from export.train_aux import (
+from export.train.auxiliary import (
     ATTENTION_WEIGHT,
     AUX_LOSSES,
     LayerTap,
@@ -41,21 +49,29 @@ from export.train_aux import (
     pointer_loss,
     retrieval_layer,
 )
-from export.train_data import (
+from export.train.data import (
     DEFAULT_CAMERA_SPEC,
     DEFAULT_IMAGE_SIZE,
+    DEFAULT_STAGES,
     Curriculum,
     Sample,
     SampleEncoder,
     SampleStream,
+    Stage,
     default_settings,
     eval_samples,
 )
 
 SIZES = ("tiny", "reference")
+# The curricula: the default, and the eval task's stage alone (a run continued from a trained model).
+STAGES = {"full": DEFAULT_STAGES, "final": (Stage(0.0, DEFAULT_STAGES[-1].n_objects,
+                                                  DEFAULT_STAGES[-1].min_visible),)}
+# What a resumed run keeps from the run it continues, whatever it is given: the data it trains on.
+KEPT_ON_RESUME = ("image_size", "camera_spec", "stages", "size")
 STATE_FILE = "train-state.pt"
 LOG_FILE = "train-log.json"
 PLOT_FILE = "loss.png"
+BEST_DIR = "best"  # the checkpoint of the best held-out eval so far (IoU > 0.5, then mean IoU)
 # The reference size: REFERENCE-MODEL-NOTES.md's prototype B (vision 4 blocks of 128, LM 4 layers of 192).
 REFERENCE_TEXT = dict(hidden_size=192, intermediate_size=512, num_hidden_layers=4, num_attention_heads=6,
                       num_key_value_heads=2,
@@ -93,6 +109,7 @@ class TrainConfig:
     image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE
     camera_spec: str = DEFAULT_CAMERA_SPEC
     threads: int = 1  # 2 threads on a shared 2-core machine were 100x slower per op than 1
+    stages: str = "full"  # the curriculum: "full" (DEFAULT_STAGES) or "final" (the eval task throughout)
 
     def check(self) -> None:
         if self.steps is None and self.minutes is None:
@@ -103,6 +120,8 @@ class TrainConfig:
             raise TrainError(f"--size {self.size!r} is unknown; use one of {SIZES}")
         if self.aux not in AUX_LOSSES:
             raise TrainError(f"--aux {self.aux!r} is unknown; use one of {AUX_LOSSES}")
+        if self.stages not in STAGES:
+            raise TrainError(f"stages {self.stages!r} is unknown; use one of {tuple(STAGES)}")
         if self.batch < 1 or self.lr <= 0:
             raise TrainError(f"batch ({self.batch}) must be >= 1 and lr ({self.lr}) > 0")
 
@@ -161,7 +180,7 @@ def collate(samples: list[Sample], pad_id: int, image_pad_id: int, device: str) 
 
 def losses(model, heads, batch: dict[str, Any], image_pad_id: int, aux: str,
            tap: LayerTap | None = None, token_weights=None) -> dict[str, Any]:
-    """{"text": answer-token cross-entropy, + the parts of the `aux` loss (export.train_aux)}; `tap`
+    """{"text": answer-token cross-entropy, + the parts of the `aux` loss (export.train.auxiliary)}; `tap`
     (dense only) is the `LayerTap` hooked into `model`; `token_weights` [vocab] weighs the answer
     tokens by their target (a weighted mean)."""
     import torch.nn.functional as F
@@ -190,13 +209,18 @@ def lr_factor(step: int, progress: float, warmup_steps: int) -> float:
 # ---------------------------------------------------------------------------------- held-out eval
 def evaluate(model, encoder: SampleEncoder, samples: list[Sample]) -> dict[str, float]:
     """Grammar-constrained greedy decoding (export.verify.torch_greedy, on a CPU copy of the model) on
-    held-out samples: parse rate, IoU > 0.5 share, mean IoU, distinct boxes, action exact-match share."""
+    held-out samples: parse rate, IoU > 0.5 share, mean IoU, distinct boxes, action exact-match share,
+    the decoded action's mean absolute error per axis against the truth action, and `cr1`: the share
+    whose decoded action, applied to the start pose (within the soft limits), meets the completion
+    criterion (`eyevla-edge eval`'s CR@1 executes it on the mock mount; this is the same criterion
+    without the mount). An unparsed answer counts as a miss, with the truth action as its error."""
     from edge.inference.preprocess import rope_position_ids
     from export.verify import GRAMMAR_MAX_TOKENS, Prompt, torch_greedy
 
     cpu = copy.deepcopy(model).to("cpu").eval()
     pad = encoder.token_ids["<|image_pad|>"]
-    parsed, hits, ious, boxes, actions = 0, 0, [], set(), 0
+    parsed, hits, ious, boxes, actions, completed = 0, 0, [], set(), 0, 0
+    errors: dict[str, list[float]] = {"pan": [], "tilt": [], "zoom": []}
     for s in samples:
         ids = s.input_ids[:s.answer_start]
         positions, delta = rope_position_ids(ids, pad, s.grid_thw, 2)
@@ -206,6 +230,8 @@ def evaluate(model, encoder: SampleEncoder, samples: list[Sample]) -> dict[str, 
             out = encoder.grammar.parse(tokens)
         except ValueError:
             ious.append(0.0)
+            for axis in errors:
+                errors[axis].append(abs(s.episode.truth_action.value(axis)))
             continue
         parsed += 1
         v = iou(out.bbox, s.box)
@@ -213,9 +239,30 @@ def evaluate(model, encoder: SampleEncoder, samples: list[Sample]) -> dict[str, 
         hits += v > 0.5
         boxes.add(out.bbox)
         actions += out.action == encoder.vocabulary.decode(encoder.vocabulary.encode(s.episode.truth_action))
+        for axis in errors:
+            errors[axis].append(abs(out.action.value(axis) - s.episode.truth_action.value(axis)))
+        completed += completes(s.episode, out.action)
     n = max(1, len(samples))
     return {"n": len(samples), "parse": parsed / n, "iou50": hits / n, "mean_iou": float(np.mean(ious)),
-            "distinct_boxes": len(boxes), "action_exact": actions / n}
+            "distinct_boxes": len(boxes), "action_exact": actions / n, "cr1": completed / n,
+            **{f"{axis}_mae": float(np.mean(v)) if v else None for axis, v in errors.items()}}
+
+
+def completes(episode: Episode, action) -> bool:
+    """Whether `action` (an edge.actions.Action) from the episode's start pose, clamped to its soft
+    limits, meets the completion criterion for its target (False when the target is behind the camera)."""
+    moved = (episode.start_pose[0] + action.pan_deg, episode.start_pose[1] + action.tilt_deg,
+             episode.start_pose[2] + action.zoom_units)
+    limits = list(episode.settings.limits)
+    limits[2] = (max(limits[2][0], 0.0), min(limits[2][1], episode.camera.zoom_max_units))
+    pose = tuple(min(max(v, lo), hi) for v, (lo, hi) in zip(moved, limits, strict=True))
+    cam = episode.open_camera()
+    try:
+        return bool(cam.score(episode.label, pose=pose).ok)
+    except ValueError:  # behind the camera
+        return False
+    finally:
+        cam.close()
 
 
 # ---------------------------------------------------------------------------------- files
@@ -257,17 +304,23 @@ def plot_loss(out: Path, log: dict[str, Any]) -> Path | None:
     return out / PLOT_FILE
 
 
-def save(out: Path, model, tokenizer, preprocessor: Path, state: dict[str, Any]) -> None:
-    """The checkpoint (build-readable) and the resume state, each replaced whole."""
+def _merit(result: dict[str, Any]) -> tuple[float, float]:
+    return result["iou50"], result["mean_iou"]
+
+
+def save(out: Path, model, tokenizer, preprocessor: Path, state: dict[str, Any] | None) -> None:
+    """The checkpoint (build-readable) and the resume state (None: none), each replaced whole."""
     import torch
 
+    out.mkdir(parents=True, exist_ok=True)
     tmp = out / ".saving"
     shutil.rmtree(tmp, ignore_errors=True)
     model.save_pretrained(tmp)
     tokenizer.save_pretrained(tmp)
     if preprocessor != tmp / preprocessor.name:
         shutil.copyfile(preprocessor, tmp / "preprocessor_config.json")
-    torch.save(state, tmp / STATE_FILE)
+    if state is not None:
+        torch.save(state, tmp / STATE_FILE)
     for f in tmp.iterdir():
         f.replace(out / f.name)
     tmp.rmdir()
@@ -287,7 +340,12 @@ def _start(cfg: TrainConfig, out: Path, resume: bool):
             raise TrainError(f"--resume: {out} holds no {STATE_FILE}; start without --resume")
         tokenizer = AutoTokenizer.from_pretrained(out)
         model = Qwen2_5_VLForConditionalGeneration.from_pretrained(out, dtype=torch.float32)
-        return model, tokenizer, torch.load(out / STATE_FILE, weights_only=False)
+        state = torch.load(out / STATE_FILE, weights_only=False)
+        for name in KEPT_ON_RESUME:  # the run's data settings, whatever this sitting was given
+            if name in state.get("config", {}):
+                value = state["config"][name]
+                setattr(cfg, name, tuple(value) if isinstance(value, list) else value)
+        return model, tokenizer, state
     if out.exists() and any(out.iterdir()):
         raise TrainError(f"{out} is not empty; pass --resume to continue that run, or choose a new --out")
     init = make_checkpoint(out / ".init", size="tiny", seed=cfg.seed)  # tokenizer + preprocessor files
@@ -308,10 +366,11 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
         raise TrainError("--device cuda: torch sees no CUDA device here; use --device cpu")
     torch.set_num_threads(max(1, cfg.threads))
     model, tokenizer, state = _start(cfg, out, resume)
+    cfg.check()
     out.mkdir(parents=True, exist_ok=True)
     model.to(cfg.device).train()
     encoder = SampleEncoder(tokenizer, tuple(cfg.image_size))
-    curriculum = Curriculum(default_settings(cfg.camera_spec))
+    curriculum = Curriculum(default_settings(cfg.camera_spec), STAGES[cfg.stages])
     hidden = model.config.text_config.hidden_size
     head = aux_heads(cfg.aux, hidden, len(LABELS), encoder.grid)
     if head is not None and state is not None and state.get("head") is not None:
@@ -328,15 +387,27 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
         tap = LayerTap(model, k)
         tap.first(model)
     params = list(model.parameters()) + (list(head.parameters()) if head is not None else [])
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.98))
-    log: dict[str, Any] = {"config": asdict(cfg), "train": [], "eval": []}
+    groups = [{"params": list(model.parameters())}]  # group 0: the model; group 1: the auxiliary heads
+    if head is not None:
+        groups.append({"params": list(head.parameters())})
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.98))
+    # A run started from trained weights trains its new heads alone first (their random gradients
+    # would otherwise pull the trained model around); the model's warm-up starts after them.
+    heads_first = int(state.get("heads_first", 0)) if state is not None else 0
+    log: dict[str, Any] = {"config": asdict(cfg), "runs": [], "train": [], "eval": []}
     step, position, elapsed_before = 0, 0, 0.0
     if state is not None:
-        opt.load_state_dict(state["optimizer"])
+        if state.get("optimizer") is not None:  # None: a run started from a checkpoint's weights
+            opt.load_state_dict(state["optimizer"])
         if head is not None and state.get("head") is not None:
             head.load_state_dict(state["head"])
         step, position, elapsed_before, log["train"], log["eval"] = (
             state["step"], state["position"], state["elapsed_s"], state["train"], state["eval"])
+        log["runs"] = list(state.get("runs", []))
+        for key in ("history", "best"):
+            if state.get(key):
+                log[key] = state[key]
+    log["runs"].append(sitting(cfg, step, position, elapsed_before))
     stream = SampleStream(encoder, curriculum, seed=cfg.seed, position=position)
     held_out = (eval_samples(encoder, curriculum.final, cfg.eval_count, seed=cfg.seed)
                 if cfg.eval_count else [])
@@ -362,7 +433,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
         state = {"step": step, "position": stream.position, "optimizer": opt.state_dict(),
                  "head": head.state_dict() if head is not None else None,
                  "elapsed_s": elapsed_before + time.monotonic() - t0, "train": log["train"],
-                 "eval": log["eval"], "config": asdict(cfg)}
+                 "eval": log["eval"], "config": asdict(cfg), "runs": log["runs"],
+                 "history": log.get("history"), "heads_first": heads_first, "best": log.get("best")}
+        log["runs"][-1].update(end_step=step, end_samples=stream.position,
+                               end_elapsed_s=round(state["elapsed_s"], 1))
         save(out, model, tokenizer, out / "preprocessor_config.json", state)
         _write_log(out, log)
         plot_loss(out, log)
@@ -370,48 +444,69 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     def run_eval() -> None:
         if not held_out:
             return
-        result = {"step": step, "elapsed_s": round(elapsed_before + time.monotonic() - t0, 1),
+        started = time.monotonic()
+        result = {"step": step, "samples": stream.position,
+                  "elapsed_s": round(elapsed_before + time.monotonic() - t0, 1),
                   **evaluate(model, encoder, held_out)}
+        result["eval_s"] = round(time.monotonic() - started, 1)
+        best = max(log["eval"], key=_merit, default=None)
         log["eval"].append(result)
+        if best is None or _merit(result) > _merit(best):
+            save(out / BEST_DIR, model, tokenizer, out / "preprocessor_config.json", None)
+            log["best"] = result
         say(f"eval at step {step}: parse {result['parse']:.0%}, IoU>0.5 {result['iou50']:.0%}, mean IoU "
-            f"{result['mean_iou']:.3f}, {result['distinct_boxes']} distinct boxes, action exact "
-            f"{result['action_exact']:.0%} ({result['n']} held-out episodes)")
+            f"{result['mean_iou']:.3f}, CR@1 {result['cr1']:.0%}, pan/tilt/zoom MAE "
+            + "/".join("-" if result[f"{a}_mae"] is None else f"{result[f'{a}_mae']:.1f}"
+                       for a in ("pan", "tilt", "zoom"))
+            + f", {result['distinct_boxes']} distinct boxes ({result['n']} held-out episodes, "
+              f"{result['eval_s']:.0f} s)")
 
-    while progress_now() < 1.0:
-        progress = progress_now()
-        for g in opt.param_groups:
-            g["lr"] = cfg.lr * lr_factor(step, progress, cfg.warmup_steps)
-        batch = collate(stream.batch(cfg.batch, progress), pad_id, image_pad, cfg.device)
-        parts = losses(model, head, batch, image_pad, cfg.aux, tap, weights)
-        loss = parts["text"] + cfg.aux_weight * sum(v for k, v in parts.items() if k != "text")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
-        step += 1
-        window.append({k: float(v.detach()) for k, v in parts.items()})
-        if step % cfg.log_every == 0 or progress_now() >= 1.0:
-            spent = time.monotonic() - t0
-            entry = {"step": step, "samples": stream.position, "lr": opt.param_groups[0]["lr"],
-                     "elapsed_s": round(elapsed_before + spent, 1),
-                     "stage": curriculum.stage_at(progress),
-                     **{k: float(np.mean([w[k] for w in window])) for k in window[0]}}
-            log["train"].append(entry)
-            window = []
-            rate = (stream.position - position) / max(spent, 1e-9)
-            done = progress_now()
-            eta = (1.0 - done) * spent / max(done - _progress_at_start(state, cfg), 1e-9)
-            say(f"step {step}" + (f"/{cfg.steps}" if cfg.steps else "") + f" loss {entry['text']:.4f}"
-                + "".join(f" {k} {entry[k]:.3f}" for k in parts if k != "text")
-                + f" lr {entry['lr']:.2e} stage {entry['stage']} {rate:.1f} samples/s"
-                + f" ETA {format_seconds(eta)}")
-        now = time.monotonic()
-        if now - last_eval >= cfg.eval_s:
-            run_eval()
-            last_eval = time.monotonic()
-        if now - last_ckpt >= cfg.checkpoint_s:
-            checkpoint()
-            last_ckpt = time.monotonic()
+    if state is not None and state.get("init") and not log["eval"]:
+        run_eval()  # where a run from trained weights starts, on this run's held-out episodes
+    stop: list[int] = []
+    previous = {sig: signal.signal(sig, lambda number, _frame: stop.append(number))
+                for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        while progress_now() < 1.0 and not stop:
+            progress = progress_now()
+            opt.param_groups[0]["lr"] = (cfg.lr * lr_factor(step - heads_first, progress, cfg.warmup_steps)
+                                         if step >= heads_first else 0.0)
+            for g in opt.param_groups[1:]:
+                g["lr"] = cfg.lr * lr_factor(step, progress, cfg.warmup_steps)
+            batch = collate(stream.batch(cfg.batch, progress), pad_id, image_pad, cfg.device)
+            parts = losses(model, head, batch, image_pad, cfg.aux, tap, weights)
+            loss = parts["text"] + cfg.aux_weight * sum(v for k, v in parts.items() if k != "text")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 1.0)
+            opt.step()
+            step += 1
+            window.append({k: float(v.detach()) for k, v in parts.items()})
+            if step % cfg.log_every == 0 or progress_now() >= 1.0:
+                spent = time.monotonic() - t0
+                entry = {"step": step, "samples": stream.position, "lr": opt.param_groups[0]["lr"],
+                         "elapsed_s": round(elapsed_before + spent, 1),
+                         "stage": curriculum.stage_at(progress),
+                         **{k: float(np.mean([w[k] for w in window])) for k in window[0]}}
+                log["train"].append(entry)
+                window = []
+                rate = (stream.position - position) / max(spent, 1e-9)
+                done = progress_now()
+                eta = (1.0 - done) * spent / max(done - _progress_at_start(state, cfg), 1e-9)
+                say(f"step {step}" + (f"/{cfg.steps}" if cfg.steps else "") + f" loss {entry['text']:.4f}"
+                    + "".join(f" {k} {entry[k]:.3f}" for k in parts if k != "text")
+                    + f" lr {entry['lr']:.2e} stage {entry['stage']} {rate:.1f} samples/s"
+                    + f" ETA {format_seconds(eta)}")
+            now = time.monotonic()
+            if now - last_eval >= cfg.eval_s:
+                run_eval()
+                last_eval = time.monotonic()
+            if now - last_ckpt >= cfg.checkpoint_s:
+                checkpoint()
+                last_ckpt = time.monotonic()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     run_eval()
     if tap is not None:
         tap.remove()
@@ -419,6 +514,33 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     say(f"wrote {out} (step {step}, {stream.position} samples); log {out / LOG_FILE}, "
         f"curve {out / PLOT_FILE}")
     return log
+
+
+def cpu_name() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo) and whether it has AVX-512 / AMX / bf16 arithmetic."""
+    name, flags = platform.processor() or platform.machine(), set()
+    try:
+        info = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        info = []
+    for line in info:
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and name in ("", platform.machine(), platform.processor()):
+            name = value.strip()
+        elif key.strip() == "flags" and not flags:
+            flags = set(value.split())
+    extras = [f for f in ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16") if f in flags]
+    return f"{name} ({', '.join(extras) or 'no AVX2'})"
+
+
+def sitting(cfg: TrainConfig, step: int, samples: int, elapsed_s: float) -> dict[str, Any]:
+    """The `runs` entry of one sitting: when and where it ran, and where it started from."""
+    import torch
+
+    return {"started_utc": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "cpu": cpu_name(), "threads": cfg.threads, "device": cfg.device, "torch": torch.__version__,
+            "batch": cfg.batch, "lr": cfg.lr, "minutes": cfg.minutes, "stages": cfg.stages,
+            "start_step": step, "start_samples": samples, "start_elapsed_s": round(elapsed_s, 1)}
 
 
 def _progress_at_start(state: dict[str, Any] | None, cfg: TrainConfig) -> float:

@@ -10,7 +10,7 @@ A sample is what the runtime would feed the model, plus the answer it should wri
   tokenizer and checked by `edge.inference.grammar.OutputGrammar.parse`, so every target is one the
   constrained decoder can write;
 - `pointer`: the merged image token that holds the clipped box's centre (for the pointer loss);
-- the dense targets of every merged image token (for `export.train_aux`'s dense loss): which object
+- the dense targets of every merged image token (for `export.train.auxiliary`'s dense loss): which object
   covers it (`token_labels`, 0 = background, else 1 + the label's index in `edge.sim.scene.LABELS`) and
   that object's clipped box over the input size (`token_boxes`, 0..1).
 
