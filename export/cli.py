@@ -7,6 +7,8 @@ import sys
 
 import click
 
+from export.verify import CLEAR_MARGIN, MAX_MEAN_KL, MIN_CLEAR_AGREEMENT
+
 BUILD_SIDE = ("torch", "transformers", "onnx", "onnxscript", "safetensors")
 INSTALL_HINT = "pip install torch==2.13.0 && pip install 'eyevla-edge[export]'"
 
@@ -162,12 +164,14 @@ def build(model_dir: str, out: str, weights: str | None, embed: str | None, bloc
               help="Greedy tokens generated per prompt.")
 @click.option("--max-diff", type=float, default=1e-4, show_default=True,
               help="fp32 bundles: the largest max-abs difference accepted per graph.")
-@click.option("--min-agreement", type=float, default=0.9, show_default=True,
-              help="The smallest share of prompts whose bbox + action, decoded under the grammar, must "
-                   "match transformers.")
+@click.option("--max-kl", type=float, default=MAX_MEAN_KL, show_default=True,
+              help="The largest mean KL(transformers || bundle) accepted over the grammar's open choices.")
+@click.option("--min-clear-agreement", type=float, default=MIN_CLEAR_AGREEMENT, show_default=True,
+              help=f"The smallest share of clear choices (transformers' top-1 ahead by >= {CLEAR_MARGIN:g} "
+                   f"nats) where the bundle's top-1 token must be the same.")
 @click.option("--threads", type=int, default=1, show_default=True)
 def verify(model_dir: str, bundle_dir: str, n_prompts: int, steps: int, max_diff: float,
-           min_agreement: float, threads: int) -> None:
+           max_kl: float, min_clear_agreement: float, threads: int) -> None:
     """Compare a bundle with transformers on synthetic prompts; exit 1 when a threshold fails."""
     require_build_side("verify")
     from edge.inference.bundle import BundleError
@@ -177,7 +181,8 @@ def verify(model_dir: str, bundle_dir: str, n_prompts: int, steps: int, max_diff
     try:
         _threads(threads)
         report = verify_bundle(model_dir, bundle_dir, n_prompts=n_prompts, steps=steps, max_diff=max_diff,
-                               min_agreement=min_agreement, threads=threads, progress=click.echo)
+                               max_kl=max_kl, min_clear_agreement=min_clear_agreement, threads=threads,
+                               progress=click.echo)
     except (ExportError, BundleError, ValueError, OSError) as exc:
         raise click.ClickException(str(exc)) from exc
     click.echo(report.format())

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from edge.inference import bundle as fmt
+from export.weights import INT8_WEIGHT_BITS
 
 DECODER_OPS = ("MatMul",)
 EMBED_OPS = ("Gather",)
@@ -91,8 +92,11 @@ def _quantize_in_place(path: Path, op_types: tuple[str, ...], per_channel: bool,
             quantizer.process()
             quantizer.model.save_model_to_file(str(out), use_external_data_format=external.exists())
         else:
+            # reduce_range: 7-bit weights, exact on CPUs without VNNI too (export/weights.py,
+            # INT8_WEIGHT_BITS); the embedding's Gather table is dequantized in float and keeps 8.
             quantize_dynamic(str(path), str(out), op_types_to_quantize=list(op_types),
                              per_channel=per_channel, weight_type=QuantType.QInt8,
+                             reduce_range="MatMul" in op_types,
                              use_external_data_format=external.exists())
         if external.exists():
             external.unlink()
@@ -144,7 +148,8 @@ def quantize_graphs(directory: Path, mode: str, lm_head: dict[str, Any],
                            "symmetric": True, "accuracy_level": 4, "op_types": list(DECODER_OPS)}
     else:
         info["decoder"] = {"method": "onnxruntime.quantization.quantize_dynamic", "weight_type": "QInt8",
-                           "op_types": list(DECODER_OPS), "per_channel": True}
+                           "op_types": list(DECODER_OPS), "per_channel": True, "reduce_range": True,
+                           "weight_bits": INT8_WEIGHT_BITS}
     info["embed"] = {"method": "onnxruntime.quantization.quantize_dynamic", "weight_type": "QInt8",
                      "op_types": list(EMBED_OPS), "per_channel": False}
     return info

@@ -32,7 +32,7 @@ from export.checks import ExportError, check_output, read_checkpoint_config, rea
 from export.decoder_builder import build_decoder, build_embed, text_shape
 from export.progress import Meter
 from export.safetensors_stream import CheckpointFormatError, SafetensorsReader
-from export.weights import DEFAULT_BLOCK, EMBED_FORMATS, LINEAR_FORMATS, check_block_size
+from export.weights import DEFAULT_BLOCK, EMBED_FORMATS, INT8_WEIGHT_BITS, LINEAR_FORMATS, check_block_size
 
 VISION_FORMATS = ("fp32", "int8")
 DEFAULT_EMBED = {"fp32": "fp32", "int8": "int8", "nbits8": "int8", "nbits4": "int4"}
@@ -133,7 +133,8 @@ def quantization_record(weights: str, embed: str, block_size: int, lm_head: dict
     decoder: Any = "fp32"
     if weights == "int8":
         decoder = {"method": "DynamicQuantizeLinear + MatMulInteger (written directly)",
-                   "weight_type": "QInt8", "op_types": ["MatMul"], "per_channel": True}
+                   "weight_type": "QInt8", "op_types": ["MatMul"], "per_channel": True,
+                   "weight_bits": INT8_WEIGHT_BITS}
     elif weights.startswith("nbits"):
         decoder = {"method": "com.microsoft MatMulNBits (written directly)", "bits": int(weights[5:]),
                    "block_size": block_size, "symmetric": True, "accuracy_level": 4, "op_types": ["MatMul"]}

@@ -10,11 +10,17 @@ For each synthetic prompt (a generated image at the bundle's model input size + 
 - greedy tokens: `model.generate(do_sample=False)` against the bundle's greedy loop (full lm_head);
 - grammar: the bbox + action decoded under edge.inference.grammar's constraints by PyTorch (fp32, generate()
   with the grammar mask) and by the device's own path, `edge.inference.runtime.Runtime.decide` on the BGR
-  frame (a minimal loop here, `ort_greedy`, if edge.inference.runtime is absent).
+  frame (a minimal loop here, `ort_greedy`, if edge.inference.runtime is absent);
+- fidelity (what quantization tools report): along transformers' own constrained answer (teacher-forced,
+  so one early difference does not decide the rest), at every choice the grammar leaves open, the
+  next-token distributions of both sides over the legal tokens: mean KL(transformers || bundle), top-1
+  agreement, and top-1 agreement where transformers' choice is clear (its top-1 logit ahead of the
+  second by at least `CLEAR_MARGIN` nats). A random-weight checkpoint's near-ties move the exact
+  bbox + action (reported, not judged) but not these.
 
 `verify_bundle` returns a VerifyReport; `eyevla-export verify` prints it and exits non-zero when fp32
-parity is worse than `max_diff`, fp32 greedy tokens differ, or the bbox + action agreement is below
-`min_agreement`.
+parity is worse than `max_diff`, fp32 greedy tokens differ, the mean KL is above `max_kl`, or the
+clear-margin top-1 agreement is below `min_clear_agreement`.
 """
 
 from __future__ import annotations
@@ -37,6 +43,15 @@ INSTRUCTIONS = (
 
 # The longest constrained output: a 21-token box, a 25-token action (29.9, 29.9, 999), end of turn.
 GRAMMAR_MAX_TOKENS = 64
+
+# Fidelity thresholds (see the module doc). A choice is clear when transformers' best legal token leads
+# the second by CLEAR_MARGIN nats of logit (p1/p2 >= e). Set from measurements (docs/bundle.md,
+# "Fidelity"; 40 prompts, AMD EPYC AVX2 without VNNI): on the reference model, mean KL 0.0005 for int8
+# with 7-bit weights, 0.0001 nbits8, 0 fp32, and 0.0035 for int8 with full-range 8-bit weights, whose
+# saturating AVX2 kernel this threshold is there to catch; the tiny random checkpoint: ~0 for all.
+CLEAR_MARGIN = 1.0
+MAX_MEAN_KL = 0.002
+MIN_CLEAR_AGREEMENT = 0.98
 
 
 def synthetic_image(index: int, width: int, height: int) -> np.ndarray:
@@ -96,6 +111,7 @@ class OrtBundle:
                  "position_ids": positions.astype(np.int64), **dict(zip(self.past_names, past, strict=True))}
         out = self.decoder.run(None, feeds)
         return out[0][0, -1], out[1:]
+
 
 
 @dataclass
@@ -246,6 +262,89 @@ def graph_diffs(model, ort_model: OrtBundle, prompt: Prompt, decode_steps: int) 
     return diffs
 
 
+# ---------------------------------------------------------------------------- fidelity
+@dataclass
+class ChoiceStats:
+    """Per grammar choice (a position with more than one legal token), summed over prompts."""
+
+    n: int = 0
+    kl_sum: float = 0.0
+    same_top1: int = 0
+    n_clear: int = 0
+    same_top1_clear: int = 0
+
+    def add(self, ref_logits: np.ndarray, got_logits: np.ndarray) -> None:
+        """One choice: both sides' logits over the same legal tokens."""
+        p_log = _log_softmax(ref_logits.astype(np.float64))
+        q_log = _log_softmax(got_logits.astype(np.float64))
+        self.n += 1
+        self.kl_sum += float(np.sum(np.exp(p_log) * (p_log - q_log)))
+        same = int(np.argmax(ref_logits)) == int(np.argmax(got_logits))
+        self.same_top1 += same
+        top2 = np.sort(ref_logits)[-2:]
+        if top2[1] - top2[0] >= CLEAR_MARGIN:
+            self.n_clear += 1
+            self.same_top1_clear += same
+
+    @property
+    def mean_kl(self) -> float:
+        return self.kl_sum / self.n if self.n else 0.0
+
+    @property
+    def top1_agreement(self) -> float:
+        return self.same_top1 / self.n if self.n else 1.0
+
+    @property
+    def clear_agreement(self) -> float:
+        return self.same_top1_clear / self.n_clear if self.n_clear else 1.0
+
+
+def _log_softmax(x: np.ndarray) -> np.ndarray:
+    x = x - x.max()
+    return x - np.log(np.exp(x).sum())
+
+
+def choice_logits(model, ort_model: OrtBundle, prompt: Prompt, grammar, answer: list[int]
+                  ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(transformers' logits, the bundle's logits) over the legal tokens at each open grammar choice of
+    `answer` (transformers' constrained output), both sides teacher-forced on it."""
+    import torch
+
+    pad = ort_model.bundle.prompt.token_ids["image_pad"]
+    steps: list[np.ndarray] = []  # the legal ids before each answer token that had a choice
+    at: list[int] = []
+    state = grammar.initial_state()
+    for j, token in enumerate(answer):
+        if grammar.is_done(state):
+            break
+        allowed = grammar.allowed_ids(state)
+        if len(allowed) > 1:
+            steps.append(allowed)
+            at.append(j)
+        state = grammar.advance(state, token)
+    if not at:
+        return []
+    n = len(prompt.input_ids)
+    used = answer[:at[-1]]  # the tokens fed before the last choice
+    ids = np.concatenate([prompt.input_ids, np.asarray(used, np.int64)])
+    full = Prompt(ids, prompt.pixel_values, prompt.grid_thw, prompt.positions, prompt.rope_delta)
+    with torch.no_grad():
+        logits = model(**_torch_inputs(model, full)).logits[0].float().numpy()
+    # the bundle: the prompt, then the answer up to each choice (the graph gives the last position's state)
+    hidden, past = ort_model.step(_embed_prompt(ort_model, prompt, pad), prompt.positions[:, None, :],
+                                  ort_model.empty_past())
+    out, fed = [], 0
+    for j, allowed in zip(at, steps, strict=True):
+        if j > fed:
+            run = np.asarray(answer[fed:j], np.int64)
+            positions = _next_positions(prompt, n + fed, len(run))
+            hidden, past = ort_model.step(ort_model.embeddings(run), positions, past)
+            fed = j
+        got = np.asarray(ort_model.lm_head.logits(hidden, allowed), dtype=np.float32)
+        out.append((logits[n - 1 + j][allowed], got))
+    return out
+
+
 # ---------------------------------------------------------------------------- the report
 @dataclass
 class VerifyReport:
@@ -261,6 +360,9 @@ class VerifyReport:
     grammar_path: str = ""  # which bundle-side decoder produced them
     failures: list[str] = field(default_factory=list)
     weight_format: str = ""  # the decoder's (bundle.weight_format): int8, nbits8, nbits4, fp32
+    choices: ChoiceStats = field(default_factory=ChoiceStats)  # the fidelity figures (module doc)
+    max_kl: float = MAX_MEAN_KL
+    min_clear_agreement: float = MIN_CLEAR_AGREEMENT
 
     @property
     def passed(self) -> bool:
@@ -275,7 +377,13 @@ class VerifyReport:
                      f"{self.greedy_token_agreement:.1%} of tokens before the first divergence")
         if self.grammar_agreement is not None:
             lines.append(f"  bbox + action under the grammar identical: {self.grammar_agreement:.1%} "
-                         f"of prompts (bundle side: {self.grammar_path})")
+                         f"of prompts (bundle side: {self.grammar_path}; reported, not judged)")
+        c = self.choices
+        lines.append(f"  fidelity over {c.n} grammar choices: mean KL {c.mean_kl:.4f} "
+                     f"(pass <= {self.max_kl:g}), "
+                     f"top-1 agreement {c.top1_agreement:.1%}; where the reference's choice is clear "
+                     f"(margin >= {CLEAR_MARGIN:g} nats, {c.n_clear} choices): {c.clear_agreement:.1%} "
+                     f"(pass >= {self.min_clear_agreement:.0%})")
         lines.append("  PASS" if self.passed else "  FAIL: " + "; ".join(self.failures))
         return "\n".join(lines)
 
@@ -291,22 +399,22 @@ def _agreement(a: list[int], b: list[int]) -> int:
 
 def make_grammar(bundle: fmt.Bundle):
     """edge.inference.grammar's OutputGrammar for this bundle's tokenizer, vocabulary and model input size."""
-    from tokenizers import Tokenizer
-
     from edge.inference.grammar import OutputGrammar, corner_separator_tokens
+    from edge.inference.tokenizer import BundleTokenizer
 
-    tokenizer = Tokenizer.from_file(str(bundle.tokenizer_path))
-    vocab = tokenizer.get_vocab(with_added_tokens=True)
-    separator = corner_separator_tokens(lambda text: tokenizer.encode(text, add_special_tokens=False).tokens)
+    tokenizer = BundleTokenizer.from_file(bundle.tokenizer_path)
+    separator = corner_separator_tokens(tokenizer.tokens)
     p = bundle.prompt.tokens
-    return OutputGrammar(vocab, bundle.vocabulary(), bundle.preprocess.width, bundle.preprocess.height,
+    return OutputGrammar(tokenizer.vocabulary(), bundle.vocabulary(), bundle.preprocess.width,
+                         bundle.preprocess.height,
                          box_start=p["box_start"], box_end=p["box_end"], end_of_turn=p["end_of_turn"],
                          corner_separator=separator)
 
 
 def verify_bundle(model_dir: str | Path, bundle_dir: str | Path, *, n_prompts: int = 20, steps: int = 24,
-                  decode_steps: int = 4, max_diff: float = 1e-4, min_agreement: float = 0.9,
-                  threads: int = 1, checkpoint=None, progress=None) -> VerifyReport:
+                  decode_steps: int = 4, max_diff: float = 1e-4, max_kl: float = MAX_MEAN_KL,
+                  min_clear_agreement: float = MIN_CLEAR_AGREEMENT, threads: int = 1, checkpoint=None,
+                  progress=None) -> VerifyReport:
     """Run `n_prompts` synthetic prompts through the checkpoint and the bundle; see the module doc.
 
     `progress(line)`, when given, hears of the load and of each prompt as it finishes (a real
@@ -323,7 +431,8 @@ def verify_bundle(model_dir: str | Path, bundle_dir: str | Path, *, n_prompts: i
         raise ValueError(f"{bundle_dir} has lm_head of {bundle.text.vocab_size} rows but {model_dir} has "
                          f"{model.lm_head.weight.shape[0]}: the bundle was not exported from this checkpoint")
     ort_model = OrtBundle(bundle, threads=threads)
-    report = VerifyReport(bundle.quantization, n_prompts, steps, weight_format=bundle.weight_format)
+    report = VerifyReport(bundle.quantization, n_prompts, steps, weight_format=bundle.weight_format,
+                          max_kl=max_kl, min_clear_agreement=min_clear_agreement)
     grammar = make_grammar(bundle)
     device = _device_decoder(bundle_dir, threads)
     same_prompts = same_tokens = total_tokens = same_grammar = 0
@@ -339,7 +448,10 @@ def verify_bundle(model_dir: str | Path, bundle_dir: str | Path, *, n_prompts: i
         same_prompts += ref == got
         same_tokens += _agreement(ref, got)
         total_tokens += len(ref)
-        ref_g = _parse_or_none(grammar, torch_greedy(model, prompt, GRAMMAR_MAX_TOKENS, grammar))
+        answer = torch_greedy(model, prompt, GRAMMAR_MAX_TOKENS, grammar)
+        ref_g = _parse_or_none(grammar, answer)
+        for ref_logits, got_logits in choice_logits(model, ort_model, prompt, grammar, answer):
+            report.choices.add(ref_logits, got_logits)
         if device is not None:  # the device's own path: edge.inference.runtime from the BGR frame
             decision = device.decide(image[:, :, ::-1].copy(), instruction)
             got_g = (tuple(decision.bbox_model), decision.model_action)
@@ -354,9 +466,12 @@ def verify_bundle(model_dir: str | Path, bundle_dir: str | Path, *, n_prompts: i
     report.grammar_agreement = same_grammar / n_prompts
     device_path = "edge.inference.runtime.Runtime.decide"
     report.grammar_path = device_path if device is not None else "export.verify.ort_greedy"
-    if report.grammar_agreement < min_agreement:
-        report.failures.append(f"bbox + action agreement {report.grammar_agreement:.1%} "
-                               f"< {min_agreement:.0%}")
+    c = report.choices
+    if c.mean_kl > max_kl:
+        report.failures.append(f"mean KL {c.mean_kl:.4f} > {max_kl:g}")
+    if c.clear_agreement < min_clear_agreement:
+        report.failures.append(f"clear-margin top-1 agreement {c.clear_agreement:.1%} "
+                               f"< {min_clear_agreement:.0%}")
     if bundle.quantization == "fp32":
         for name, value in report.graph_diffs.items():
             if value > max_diff:
@@ -371,11 +486,10 @@ def failure_hints(report: VerifyReport) -> list[str]:
     """What each failed threshold means and what to try, one line each."""
     hints = []
     text = " ".join(report.failures)
-    if "agreement" in text:
-        hints.append("bbox + action: the bundle decides differently from transformers on some prompts; for "
-                     "int8/nbits4 try `eyevla-export build --weights nbits8` (or --weights fp32) and "
-                     "verify again; a random-weight checkpoint has near-tie logits, so some disagreement "
-                     "is normal")
+    if "KL" in text or "top-1" in text:
+        hints.append("fidelity: the bundle's next-token distributions move away from transformers' where "
+                     "the model decides; `eyevla-edge doctor` says which formats are exact on this CPU; "
+                     "try `eyevla-export build --weights nbits8` (or --weights fp32) and verify again")
     if "max abs diff" in text:
         hints.append("graph diff: an fp32 graph computes something else than PyTorch; rebuild with "
                      "another --exporter (streamed/torchscript/dynamo) and compare; report it with the "

@@ -5,7 +5,8 @@ and recorded in the manifest's `quantization.weight_format`:
 - `fp32`: MatMul with `W.T`.
 - `int8`: the default int8 of the traced export, written directly: int8 per output channel, activations
   quantized per tensor at run time (DynamicQuantizeLinear + MatMulInteger), as
-  `onnxruntime.quantization.quantize_dynamic(per_channel=True)` emits it.
+  `onnxruntime.quantization.quantize_dynamic(per_channel=True, reduce_range=True)` emits it: the weights
+  use 7 bits (-63..63, INT8_WEIGHT_BITS), so the result is the same on every CPU (see below).
 - `nbits8` / `nbits4`: weight-only com.microsoft MatMulNBits, symmetric, one fp32 scale per `block_size`
   weights along K (zero point implied: 2^(bits-1)); accuracy_level 4 (int8 compute per block).
 Embedding table (`E [V, H]`): `fp32`; `int8` per row (int8 rows + one scale a row); `int4` per block of
@@ -25,6 +26,14 @@ from export.onnx_writer import GraphWriter
 LINEAR_FORMATS = ("fp32", "int8", "nbits8", "nbits4")
 EMBED_FORMATS = ("fp32", "int8", "int4")
 DEFAULT_BLOCK = 32
+# MatMulInteger multiplies uint8 activations by int8 weights. On x86 CPUs without VNNI (AVX2 only: many
+# NUC-class and AMD parts) onnxruntime's MLAS kernel sums pairs of products in saturating 16-bit lanes
+# (vpmaddubsw): 255 * 127 * 2 overflows int16, so full-range weights lose accuracy on those CPUs only.
+# With 7-bit weights a pair is at most 255 * 63 * 2 = 32130 < 32767: exact on AVX2, VNNI and AMX alike.
+# Measured on an AVX2-only AMD EPYC (bench/bench_int8_formats.py): as fast as 8-bit weights, the
+# saturation error gone; weight rounding error doubles, which the activations' per-tensor quantization
+# dwarfs.
+INT8_WEIGHT_BITS = 7
 ROWS = 2048  # rows quantized per step
 
 
@@ -35,10 +44,10 @@ def check_block_size(block_size: int) -> None:
 
 
 # ---------------------------------------------------------------------------- quantizers (numpy)
-def quantize_per_channel_int8(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def quantize_per_channel_int8(w: np.ndarray, bits: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """W [N, K] -> (q int8 [N, K], scale float32 [N]), symmetric: W ~ q * scale[:, None] (the same
-    per-row rule as the bundle's lm_head, `ROWS` rows at a time)."""
-    return quantize_rows_int8(w, chunk_rows=ROWS)
+    per-row rule as the bundle's lm_head, `ROWS` rows at a time; `bits` 7 or 8)."""
+    return quantize_rows_int8(w, chunk_rows=ROWS, bits=bits)
 
 
 def quantize_blocks(w: np.ndarray, bits: int, block_size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -86,7 +95,7 @@ def emit_linear(g: GraphWriter, x: str, w: np.ndarray, bias: np.ndarray | None, 
     if fmt == "fp32":
         y = g.op("MatMul", [x, g.weight(f"{name}.weight", np.ascontiguousarray(w.T))])
     elif fmt == "int8":
-        q, scale = quantize_per_channel_int8(w)
+        q, scale = quantize_per_channel_int8(w, bits=INT8_WEIGHT_BITS)
         wq = g.weight(f"{name}.weight_quantized", np.ascontiguousarray(q.T))
         wzp = g.weight(f"{name}.weight_zero_point", np.zeros(n, dtype=np.int8))
         ws = g.weight(f"{name}.weight_scale", scale)

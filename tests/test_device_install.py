@@ -2,7 +2,11 @@
 decision with `eyevla-edge infer`; `eyevla-export` there says in one line what is missing; then the
 README's swap of onnxruntime for a provider wheel (onnxruntime-openvino) and the decision again.
 
-Slow (a real pip install from PyPI, about a minute with a warm pip cache); CI runs it.
+Every test runs on two installs: `lock` (`pip install -c constraints/device.txt`, what we promise) and
+`newest` (plain `pip install`, the newest versions pyproject's ranges allow: what a user without the
+lock gets). A failure names the versions of that install's runtime dependencies.
+
+Slow (a real pip install from PyPI, about a minute each with a warm pip cache); CI runs it.
 """
 
 from __future__ import annotations
@@ -24,24 +28,38 @@ def _run(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.Complet
     return subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=timeout)
 
 
+RUNTIME = ("numpy", "onnxruntime", "opencv-python-headless", "tokenizers", "pyserial", "pymodbus", "click")
+
+
+def installed(venv: Path) -> str:
+    """'name==version' of the runtime dependencies in `venv`, for failure messages."""
+    code = ("import importlib.metadata as m\n"
+            f"for n in {RUNTIME!r}:\n"
+            "    try: print(f'{n}=={m.version(n)}', end=' ')\n"
+            "    except m.PackageNotFoundError: print(f'{n} missing', end=' ')\n")
+    return _run([str(venv / "bin" / "python"), "-c", code], cwd=venv).stdout.strip()
+
+
 def _infer(venv: Path, bundle: Path, image: Path, *extra: str) -> dict:
     done = _run([str(venv / "bin" / "eyevla-edge"), "infer", "--bundle", str(bundle), "--image", str(image),
                  "--instruction", "find the cup", "--json", *extra], cwd=image.parent)
-    assert done.returncode == 0, done.stdout + done.stderr
+    assert done.returncode == 0, f"[{installed(venv)}]\n{done.stdout}{done.stderr}"
     return json.loads(done.stdout)
 
 
-@pytest.fixture(scope="module")
-def device_venv(tmp_path_factory) -> Path:
-    """A venv with `pip install <a copy of the repo>` (the copy keeps build/ out of the working tree)."""
-    work = tmp_path_factory.mktemp("device")
+@pytest.fixture(scope="module", params=["lock", "newest"])
+def device_venv(request, tmp_path_factory) -> Path:
+    """A venv with `pip install <a copy of the repo>` (the copy keeps build/ out of the working tree),
+    with the lock (constraints/device.txt) or without it (the newest versions the ranges allow)."""
+    work = tmp_path_factory.mktemp(f"device-{request.param}")
     src = work / "src"
     shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".venv", ".git", "build", "*.egg-info", "tests",
                                                               "__pycache__", "bench", "eyevla-demo"))
     venv = work / "venv"
     assert _run([sys.executable, "-m", "venv", str(venv)], cwd=work).returncode == 0
     pip = [str(venv / "bin" / "python"), "-m", "pip", "install", "-q", "--disable-pip-version-check"]
-    done = _run([*pip, str(src)], cwd=work, timeout=500)
+    lock = ["-c", str(src / "constraints" / "device.txt")] if request.param == "lock" else []
+    done = _run([*pip, *lock, str(src)], cwd=work, timeout=500)
     assert done.returncode == 0, done.stdout + done.stderr
     return venv
 
@@ -81,6 +99,7 @@ def test_the_device_install_runs_the_shipped_reference_model(device_venv, image,
     assert "reference EyeVLA" in done.stdout and (tmp_path / "d" / "look1-before.jpg").is_file()
 
 
+@pytest.mark.parametrize("device_venv", ["lock"], indirect=True)  # it changes the venv: one install
 def test_the_readme_swap_to_onnxruntime_openvino(device_venv, tiny_bundle_int8, image):
     py = str(device_venv / "bin" / "python")
     before = _infer(device_venv, tiny_bundle_int8, image)

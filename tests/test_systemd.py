@@ -33,9 +33,9 @@ def unit_settings() -> dict[str, list[str]]:
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None,
                     reason="systemd-analyze is not installed (apt-get install systemd); .ci/run installs it")
 def test_systemd_analyze_verify(tmp_path):
-    # verify checks that ExecStart exists: point it at this venv's interpreter, keep the rest as shipped.
+    # verify checks that ExecStart(Pre) exists: point it at this venv's interpreter, keep the rest.
     text = UNIT.read_text()
-    text = re.sub(r"^ExecStart=\S+", f"ExecStart={sys.executable} -m edge.cli", text, flags=re.M)
+    text = re.sub(r"^(ExecStart(?:Pre)?)=\S+", rf"\1={sys.executable} -m edge.cli", text, flags=re.M)
     unit = tmp_path / "eyevla-edge.service"
     unit.write_text(text)
     proc = subprocess.run(["systemd-analyze", "verify", "--man=no", str(unit)], capture_output=True,
@@ -43,6 +43,11 @@ def test_systemd_analyze_verify(tmp_path):
     problems = [line for line in (proc.stdout + proc.stderr).splitlines()
                 if "eyevla-edge.service" in line]
     assert proc.returncode == 0 and not problems, proc.stdout + proc.stderr
+
+
+def test_the_unit_runs_the_quick_doctor_before_the_daemon():
+    pre = unit_settings()["ExecStartPre"][0].split()
+    assert pre[1:4] == ["doctor", "--quick", "--config"] and pre[4] == "/etc/eyevla/edge.toml"
 
 
 def test_unit_has_the_settings_the_daemon_relies_on():

@@ -15,7 +15,9 @@ from typing import Any
 
 import cv2
 
-from edge.frames import DEFAULT_TIMEOUT_S, CameraError, CameraLost, CameraTimeout, Frame, FrameSource
+from edge.camera.gstreamer import opencv_has_gstreamer
+from edge.camera.latest import LatestFrame, ReaderThreadSource
+from edge.frames import DEFAULT_TIMEOUT_S, CameraError, CameraLost, Frame, FrameSource
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
 
@@ -51,13 +53,16 @@ def _open_fix(source: int | str) -> str:
         return ("check it is plugged in and that this user may read it (group 'video'); "
                 "list devices with `v4l2-ctl --list-devices`")
     if " ! " in str(source):
-        return "check the GStreamer pipeline ends in appsink and that OpenCV was built with GStreamer"
+        if not opencv_has_gstreamer():
+            return ("this OpenCV was built without GStreamer (`cv2.getBuildInformation()`); open the "
+                    "pipeline through edge.camera.open_camera, which runs it with GStreamer's own bindings")
+        return "check the GStreamer pipeline ends in appsink; try it with `gst-launch-1.0`"
     if "://" in str(source):
         return "check the URL, the network and the credentials"
     return "check the path exists and is a video OpenCV can decode"
 
 
-class OpenCVCamera(FrameSource):
+class OpenCVCamera(ReaderThreadSource):
     """An OpenCV `VideoCapture` read on a background thread that keeps only the latest frame.
 
     `source`: device index, device path, video file, RTSP/HTTP URL or GStreamer pipeline. `width`,
@@ -87,10 +92,8 @@ class OpenCVCamera(FrameSource):
         if backend is None:  # a pipeline string needs the GStreamer backend; anything else: auto
             backend = cv2.CAP_GSTREAMER if isinstance(source, str) and " ! " in source else cv2.CAP_ANY
         self.backend = backend
-        self._cond = threading.Condition()
-        self._latest: Frame | None = None
-        self._error: CameraError | None = None
-        self._seq = 0
+        self._frames = LatestFrame(self.name)
+        self._timeout_hint = f"is the camera streaming? {_open_fix(source)}"
         self._stop = threading.Event()
         self.reconnects = 0
         self._cap = self._open()
@@ -123,10 +126,8 @@ class OpenCVCamera(FrameSource):
         try:
             self._read_loop()
         except Exception as exc:  # a crash must surface at the reader, not as silent timeouts
-            with self._cond:
-                self._error = CameraError(f"{self.name}: the reader thread failed ({type(exc).__name__}: "
-                                          f"{exc}); close and reopen the camera")
-                self._cond.notify_all()
+            self._frames.fail(CameraError(f"{self.name}: the reader thread failed ({type(exc).__name__}: "
+                                          f"{exc}); close and reopen the camera"))
         finally:
             if self._cap is not None:
                 self._cap.release()
@@ -148,22 +149,16 @@ class OpenCVCamera(FrameSource):
             ok, image = self._cap.read()
             if ok and image is not None and image.size:
                 failures = 0
-                with self._cond:
-                    self._seq += 1
-                    self._latest = Frame(image, time.monotonic(), self._seq)
-                    self._error = None
-                    self._cond.notify_all()
+                self._frames.publish(image)
                 if self.pace:  # play a file at its frame rate, not as fast as it decodes
                     next_due = max(next_due + self._period_s, time.monotonic() - self._period_s)
                     self._stop.wait(max(0.0, next_due - time.monotonic()))
                 continue
             failures += 1
             if failures >= self.max_failures:
-                with self._cond:
-                    self._error = CameraLost(
-                        f"{self.name}: {failures} consecutive reads failed; the camera is lost (retrying "
-                        f"every {self.reconnect_interval_s:g} s): {_open_fix(self.source)}")
-                    self._cond.notify_all()
+                self._frames.fail(CameraLost(
+                    f"{self.name}: {failures} consecutive reads failed; the camera is lost (retrying "
+                    f"every {self.reconnect_interval_s:g} s): {_open_fix(self.source)}"))
                 self._cap.release()
                 self._cap = None
             else:
@@ -174,34 +169,3 @@ class OpenCVCamera(FrameSource):
     def frame_size(self) -> tuple[int, int]:
         """(width, height) pixels the device delivers (what it granted, not what was asked)."""
         return self._size
-
-    @property
-    def lost(self) -> bool:
-        """True while the source is marked lost (too many failed reads, not reconnected yet)."""
-        with self._cond:
-            return self._error is not None
-
-    def read_latest(self, max_age_ms: float | None = None, timeout_s: float = DEFAULT_TIMEOUT_S) -> Frame:
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while True:
-                if self._stop.is_set():
-                    raise CameraError(f"{self.name} is closed; open it again")
-                if self._error is not None:
-                    raise CameraLost(str(self._error))
-                frame = self._latest
-                if frame is not None and (max_age_ms is None or frame.age_ms <= max_age_ms):
-                    return frame
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    what = "no frame" if max_age_ms is None else f"no frame newer than {max_age_ms:g} ms"
-                    raise CameraTimeout(f"{self.name}: {what} within {timeout_s:g} s; "
-                                        f"is the camera streaming? {_open_fix(self.source)}")
-                self._cond.wait(remaining)
-
-    def close(self) -> None:
-        self._stop.set()
-        with self._cond:
-            self._cond.notify_all()
-        if self._thread.is_alive() and self._thread is not threading.current_thread():
-            self._thread.join(timeout=5.0)

@@ -2,7 +2,9 @@
 
     0, "2", "/dev/video0"               an OpenCV device (index or path)
     "clip.mp4", "rtsp://…", "http://…"  an OpenCV file or stream
-    "v4l2src ! … ! appsink"             a GStreamer pipeline (any spec with " ! ")
+    "v4l2src ! … ! appsink"             a GStreamer pipeline (any spec with " ! "): OpenCV's GStreamer
+                                        backend where OpenCV has one, else GStreamer's own Python
+                                        bindings (`edge.camera.gstreamer`)
     "still.png", "image:still.raw.jpg"  a still image file
     "sim:generate?seed=1", "sim:scene.png?hfov=58&units_per_x=85"   the virtual PTZ camera
     "sim:generate?pose_file=/tmp/pose.json"   ... posed by `eyevla-edge mock --pose-file` (another process)
@@ -18,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from edge.camera.capture import IMAGE_SUFFIXES, ImageFileSource, OpenCVCamera
+from edge.camera.gstreamer import GstAppsinkCamera, opencv_has_gstreamer
 from edge.frames import FrameSource
 from edge.sim.virtual_camera import VirtualPTZCamera
 
@@ -47,6 +50,8 @@ def open_camera(spec: int | str, pose_source: Callable[[], Any] | None = None, *
             return ImageFileSource(spec[len("image:"):], **options)
         if isinstance(spec, str) and spec.isdigit():
             return OpenCVCamera(int(spec), **options)
+        if isinstance(spec, str) and " ! " in spec and not opencv_has_gstreamer():
+            return GstAppsinkCamera(spec, **options)
         if isinstance(spec, str) and Path(spec).suffix.lower() in IMAGE_SUFFIXES and " ! " not in spec \
                 and "://" not in spec:
             return ImageFileSource(spec, **options)

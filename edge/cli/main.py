@@ -47,3 +47,7 @@ main.add_command(infer)
 from edge.cli.eval import eval_command  # noqa: E402 - registered after main exists
 
 main.add_command(eval_command)
+
+from edge.cli.doctor import doctor  # noqa: E402 - registered after main exists
+
+main.add_command(doctor)

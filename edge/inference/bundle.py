@@ -219,19 +219,26 @@ class LmHead:
         return np.ascontiguousarray(out.T, dtype=np.float32)
 
 
-def quantize_rows_int8(weight: np.ndarray, chunk_rows: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+def quantize_rows_int8(weight: np.ndarray, chunk_rows: int = 4096, bits: int = 8
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """Symmetric per-row int8: returns (q int8 [rows, cols], scale float32 [rows]) with W ~ q * scale.
+
+    bits: 8 uses the codes -127..127; 7 uses -63..63 (the decoder's MatMulInteger weights: see
+    export/weights.py, INT8_WEIGHT_BITS).
 
     Works `chunk_rows` rows at a time, so the float temporaries stay small (a 7B lm_head is 2.2 GB in
     fp32; whole-matrix temporaries would add several GB to the export's peak RAM)."""
+    if bits not in (7, 8):
+        raise ValueError(f"int8 rows take 7 or 8 bits, not {bits}")
+    top = float((1 << (bits - 1)) - 1)
     w = np.asarray(weight, dtype=np.float32)
     q = np.empty(w.shape, dtype=np.int8)
     scale = np.empty(w.shape[0], dtype=np.float32)
     for start in range(0, w.shape[0], chunk_rows):
         rows = w[start:start + chunk_rows]
         peak = np.abs(rows).max(axis=1)
-        s = np.where(peak > 0, peak / 127.0, 1.0).astype(np.float32)
-        q[start:start + chunk_rows] = np.clip(np.rint(rows / s[:, None]), -127, 127)
+        s = np.where(peak > 0, peak / top, 1.0).astype(np.float32)
+        q[start:start + chunk_rows] = np.clip(np.rint(rows / s[:, None]), -top, top)
         scale[start:start + chunk_rows] = s
     return q, scale
 

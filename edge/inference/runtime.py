@@ -27,7 +27,9 @@ from typing import Any
 import numpy as np
 
 from edge.actions import AXES, Action
+from edge.inference import cpu
 from edge.inference.bundle import Bundle
+from edge.inference.cpu import weight_format_advice
 from edge.inference.generate import (
     DecoderRunner,
     EmbedRunner,
@@ -46,6 +48,7 @@ from edge.inference.providers import (
     parse_providers,
     with_tensorrt_options,
 )
+from edge.inference.tokenizer import BundleTokenizer
 
 ACTION_SOURCES = ("model", "geometry", "check")
 _log = logging.getLogger("eyevla.inference")
@@ -218,18 +221,15 @@ class Runtime:
     (one decision at a time: the KV buffers are reused)."""
 
     def __init__(self, bundle: Bundle, sessions: dict[str, Any], *, forced_runs: bool = True):
-        from tokenizers import Tokenizer
-
         self.bundle = bundle
         self.forced_runs = forced_runs
         self._vision, self._embed_session, self._decoder_session = (
             sessions["vision"], sessions["embed"], sessions["decoder"])
-        self.tokenizer = Tokenizer.from_file(str(bundle.tokenizer_path))
-        self.token_to_id = self.tokenizer.get_vocab(with_added_tokens=True)
+        self.tokenizer = BundleTokenizer.from_file(bundle.tokenizer_path)
+        self.token_to_id = self.tokenizer.vocabulary()
         self.vocabulary = bundle.vocabulary()
         prompt, pre, text = bundle.prompt, bundle.preprocess, bundle.text
-        self._special = sorted({t.content for t in self.tokenizer.get_added_tokens_decoder().values()
-                                if t.special})
+        self._special = self.tokenizer.special_tokens()
         self.grammar = OutputGrammar(self.token_to_id, self.vocabulary, pre.width, pre.height,
                                      box_start=prompt.tokens["box_start"], box_end=prompt.tokens["box_end"],
                                      end_of_turn=prompt.tokens["end_of_turn"],
@@ -284,6 +284,10 @@ class Runtime:
         rt = cls(bundle, sessions, forced_runs=forced_runs)
         rt._placement = placement
         _log.info(f"event=providers {' '.join(f'{k}={v!r}' for k, v in rt.providers_in_use.items())}")
+        level, advice = weight_format_advice(bundle.manifest, cpu.detect())
+        rt.format_advice = (level, advice)
+        if level != "ok":
+            _log.warning(f"event=weight_format {advice}")
         return rt
 
     # ------------------------------------------------------------------ pieces
@@ -310,11 +314,11 @@ class Runtime:
         return self._decoder.calls
 
     def _tokens(self, text: str) -> list[str]:
-        return self.tokenizer.encode(text, add_special_tokens=False).tokens
+        return self.tokenizer.tokens(text)
 
     def encode(self, text: str) -> list[int]:
         """Token ids of `text` (special-token strings become their ids; nothing added)."""
-        return self.tokenizer.encode(text, add_special_tokens=False).ids
+        return self.tokenizer.ids(text)
 
     def prompt_ids(self, instruction: str, n_image_tokens: int | None = None) -> np.ndarray:
         """The chat prompt's ids for one image and `instruction` (ValueError for a bad instruction)."""
@@ -397,7 +401,7 @@ class Runtime:
         return Decision(bbox=bbox, bbox_model=out.bbox, action=action, action_source=action_source,
                         model_action=model_action, geometry_action=geo, action_delta=delta,
                         disagreement=flagged, tokens=result.tokens,
-                        text=self.tokenizer.decode(list(result.tokens), skip_special_tokens=False),
+                        text=self.tokenizer.decode(list(result.tokens)),
                         decoder_calls=result.decoder_calls, sampled_tokens=result.sampled_tokens,
                         forced_tokens=result.forced_tokens, prompt_tokens=len(gen.prompt_ids),
                         frame_size=prepared.frame_size, input_size=prepared.input_size,

@@ -150,14 +150,17 @@ def test_int8_bundle_is_smaller_and_close(ckpt, tiny_bundle_fp32, tiny_bundle_in
     assert size["decoder.onnx"] < 0.7 and size["embed.onnx"] < 0.35, size
     ops = {n.op_type for n in __import__("onnx").load(str(tiny_bundle_int8 / "decoder.onnx")).graph.node}
     assert "MatMulInteger" in ops or "DynamicQuantizeMatMul" in ops, ops
+    assert q["decoder"]["reduce_range"] is True and q["decoder"]["weight_bits"] == 7
     report = v.verify_bundle(None, tiny_bundle_int8, n_prompts=2, steps=8, checkpoint=ckpt)
     assert report.graph_diffs["vision"] < 1e-4  # the vision graph stays fp32
-    assert 0 < report.graph_diffs["prefill"] < 0.2 and report.graph_diffs["decode"] < 0.2
-    # Measured: greedy tokens all agree; under the grammar prompt 0's int8 box ends 3 px further right
-    # (a near-tie of the random model), so 1 of 2 agrees and the default 90% threshold fails.
-    assert report.greedy_token_agreement >= 0.9
-    assert report.grammar_agreement is not None and report.grammar_agreement >= 0.5
-    assert report.passed == (report.grammar_agreement >= 0.9), report.failures
+    # Measured (20 prompts of the streamed tiny bundle): decode diff 0.043 with 7-bit weights on an
+    # AVX2-only EPYC, 0.41 with full-range weights there (the saturating kernel); VNNI CPUs compute
+    # 7-bit weights exactly too, so this bound holds on either kind of CPU.
+    assert 0 < report.graph_diffs["prefill"] < 0.1 and report.graph_diffs["decode"] < 0.1
+    assert report.greedy_token_agreement >= 0.5
+    # fidelity: judged on KL and clear-margin agreement, which a random model's near-ties do not move
+    assert report.choices.n > 0 and report.choices.mean_kl < report.max_kl, report.format()
+    assert report.passed, report.format()
     # lm_head int8 rows give logits close to the fp32 ones
     h = np.random.default_rng(0).normal(size=64).astype(np.float32)
     exact = fmt.Bundle.load(tiny_bundle_fp32).lm_head().logits(h)
@@ -175,6 +178,20 @@ def test_verify_cli_passes_fp32_and_fails_a_stated_threshold(tiny_checkpoint, ti
     assert "max abs diff prefill" in ok.output and "PASS" in ok.output
     bad = runner.invoke(export_cli, [*args, "--max-diff", "1e-12"])
     assert bad.exit_code == 1 and "verification failed" in bad.output and "> 1e-12" in bad.output
+    assert "mean KL" in ok.output and "(pass <= 0.002)" in ok.output and "(pass >= 98%)" in ok.output
+    never = runner.invoke(export_cli, [*args, "--min-clear-agreement", "1.01"])
+    assert never.exit_code == 1 and "clear-margin top-1 agreement" in never.output, never.output
+
+
+def test_fidelity_figures_of_grammar_choices():
+    stats = v.ChoiceStats()
+    stats.add(np.array([2.0, 0.0, -1.0]), np.array([2.0, 0.0, -1.0]))  # the same: KL 0, clear, agrees
+    assert stats.kl_sum == pytest.approx(0.0, abs=1e-12) and stats.n_clear == 1 and stats.same_top1 == 1
+    stats.add(np.array([0.3, 0.0]), np.array([0.0, 0.3]))  # a near-tie flipped: not clear
+    assert stats.n == 2 and stats.top1_agreement == 0.5 and stats.clear_agreement == 1.0
+    assert 0 < stats.mean_kl < 0.05
+    stats.add(np.array([3.0, 0.0]), np.array([0.0, 3.0]))  # a clear choice flipped
+    assert stats.clear_agreement == 0.5 and stats.mean_kl > 0.5
 
 
 def test_build_cli_refuses_existing_output_unless_forced(tiny_checkpoint, tmp_path):

@@ -236,6 +236,5 @@ def test_the_cuda_bundle_decides_as_the_cpu_bundles_do_on_the_cpu_ep(tmp_path):
 def test_verify_checks_a_cuda_bundle_on_the_cpu(_tiny_loaded, bundles):
     from export.verify import verify_bundle
 
-    report = verify_bundle(_tiny_loaded.path, bundles["cuda"], n_prompts=2, steps=4, min_agreement=0.0,
-                           checkpoint=_tiny_loaded)
+    report = verify_bundle(_tiny_loaded.path, bundles["cuda"], n_prompts=2, steps=4, checkpoint=_tiny_loaded)
     assert report.passed, report.format()
