@@ -12,9 +12,12 @@ Slow (a real pip install from PyPI, about a minute each with a warm pip cache); 
 from __future__ import annotations
 
 import json
+import re
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -97,6 +100,40 @@ def test_the_device_install_runs_the_shipped_reference_model(device_venv, image,
                 cwd=tmp_path)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "reference EyeVLA" in done.stdout and (tmp_path / "d" / "look1-before.jpg").is_file()
+
+
+def test_the_device_install_evaluates_runs_the_daemon_and_passes_doctor(device_venv, tmp_path):
+    exe = str(device_venv / "bin" / "eyevla-edge")
+    ev = _run([exe, "eval", "--episodes", "2", "--json"], cwd=tmp_path)
+    assert ev.returncode == 0 and "Traceback" not in ev.stderr, f"[{installed(device_venv)}]\n{ev.stderr}"
+    assert json.loads(ev.stdout)["options"]["episodes"] == 2
+    lock = ROOT / "constraints" / "device.txt"
+    doc = _run([exe, "doctor", "--port", "sim://?fast=1", "--camera", "sim:generate?seed=1", "--lock",
+                str(lock)], cwd=tmp_path)
+    assert doc.returncode == 0, f"[{installed(device_venv)}]\n{doc.stdout}{doc.stderr}"
+    assert "fail " not in doc.stdout and "ok    tokenizers" in doc.stdout and "ok    bundle:" in doc.stdout
+    # the daemon on the mock mount and the virtual camera: ready, one look through the API, SIGTERM
+    log = tmp_path / "daemon.log"
+    with open(log, "w") as err:
+        proc = subprocess.Popen([exe, "run", "--port", "sim://?fast=1", "--camera", "sim:generate?seed=1",
+                                 "--bundle", "reference", "--listen", "127.0.0.1:0"],
+                                cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=err)
+        try:
+            address = None
+            for _ in range(1200):
+                found = re.search(r"event=ready .*listen=(\S+)", log.read_text())
+                if found or proc.poll() is not None:
+                    address = found and found.group(1).strip("'\"")
+                    break
+                time.sleep(0.1)
+            assert address, f"[{installed(device_venv)}]\n{log.read_text()}"
+            look = _run([exe, "look", "Find the clock.", "--api", address, "--json"], cwd=tmp_path)
+            assert look.returncode == 0, look.stdout + look.stderr
+            assert len(json.loads(look.stdout)["decision"]["bbox"]) == 4
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            code = proc.wait(60)
+    assert code == 0 and "Traceback" not in log.read_text(), log.read_text()
 
 
 @pytest.mark.parametrize("device_venv", ["lock"], indirect=True)  # it changes the venv: one install
