@@ -15,9 +15,10 @@ from typing import Any
 import click
 
 from edge.cli.infer import THREADS_HELP
+from edge.cli.options import EVAL_SOURCES, action_source_option, joined, providers_option
 from edge.inference.reference import REFERENCE_CAMERA_SPEC
 
-SOURCES = ("model", "geometry", "check", "oracle")  # edge.eval.sources.EVAL_SOURCES
+SOURCES = EVAL_SOURCES  # edge.eval.sources.EVAL_SOURCES
 
 
 class _OneLineErrors(click.Command):
@@ -43,7 +44,9 @@ def _bad(message: str) -> None:
 @click.option("--episodes", type=int, default=200, show_default=True, help="Episodes to run.")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Episode seed (same seed: same episodes).")
-@click.option("--action-source", default="model", show_default=True, help=f"One of {', '.join(SOURCES)}.")
+@action_source_option(SOURCES, default="model",
+                      help="The model's action tokens, its box through the geometry, both compared, or "
+                           "the TRUE box through the geometry (oracle: the upper bound).")
 @click.option("--calibration", type=click.Path(dir_okay=False),
               help="Use this calibration's camera model (what the runtime believes; truth stays).")
 @click.option("--max-looks", type=int, default=1, show_default=True,
@@ -53,14 +56,16 @@ def _bad(message: str) -> None:
                    "scene); the default is the reference model's camera.")
 @click.option("--compare", "compare_bundle", help="A second bundle on the same episodes: report agreement.")
 @click.option("--threads", type=int, default=1, show_default=True, help=THREADS_HELP)
-@click.option("--providers", default=None, help="Execution providers, e.g. 'openvino,cpu' (the syntax of "
-              "`run --providers`)  [default: cpu]")
+@providers_option
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@click.option("--quiet", "-q", is_flag=True,
+              help="No progress bar (it is drawn on stderr only when stderr is a terminal).")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False),
               help="Write report.json, report.md and PNGs here.")
 def eval_command(bundle: str | None, episodes: int, seed: int, action_source: str, calibration: str | None,
                  max_looks: int, camera_spec: str, compare_bundle: str | None, threads: int, as_json: bool,
-                 report_dir: str | None, providers: str | None = None) -> None:
+                 report_dir: str | None, providers: tuple[tuple[str, ...], ...] = (),
+                 quiet: bool = False) -> None:
     """Score a bundle like the paper: pan/tilt/zoom MAE and completion rate in the virtual camera."""
     from edge.eval.run import EvalError, EvalOptions
     from edge.inference.reference import ReferenceBundleMissing, resolve_bundle
@@ -86,10 +91,11 @@ def eval_command(bundle: str | None, episodes: int, seed: int, action_source: st
     except (EvalError, EpisodeError) as exc:
         _bad(str(exc))
     _quiet_logs()
-    runs = [(bundle, _run(bundle, options, threads, label="run", providers=providers))]
+    chosen, bar = joined(providers), show_progress(quiet)
+    runs = [(bundle, _run(bundle, options, threads, label="run", providers=chosen, bar=bar))]
     if compare_bundle:
         runs.append((compare_bundle, _run(compare_bundle, options, threads, label="compare",
-                                          providers=providers)))
+                                          providers=chosen, bar=bar)))
     _print(runs, options, as_json, report_dir)
 
 
@@ -104,6 +110,14 @@ def _camera_model(calibration: str | None) -> Any:
         _bad(f"--calibration {calibration}: {exc}")
 
 
+def show_progress(quiet: bool, stream: Any = None) -> bool:
+    """The progress bar is drawn only on a terminal's stderr, and never with --quiet (a log file or a
+    pipe gets no bar lines)."""
+    stream = sys.stderr if stream is None else stream
+    isatty = getattr(stream, "isatty", None)
+    return not quiet and bool(isatty and isatty())
+
+
 def _quiet_logs() -> None:
     import logging
 
@@ -113,9 +127,12 @@ def _quiet_logs() -> None:
     logging.getLogger("firmware_bridge").setLevel(logging.ERROR)  # the mock's banner notes
 
 
-def _run(bundle: str, options: Any, threads: int, label: str,
-         providers: str | None = None) -> tuple[list[Any], float]:
-    """Load the bundle and run every episode, with a progress bar (episodes done, running CR)."""
+def _run(bundle: str, options: Any, threads: int, label: str, providers: Any = None,
+         bar: bool = True) -> tuple[list[Any], float]:
+    """Load the bundle and run every episode, with a progress bar on stderr (episodes done, running CR,
+    ETA) when `bar`."""
+    import contextlib
+
     from edge.eval.run import Rig
     from edge.inference.bundle import BundleError
     from edge.inference.runtime import Runtime
@@ -127,13 +144,15 @@ def _run(bundle: str, options: Any, threads: int, label: str,
         sys.exit(1)
     t0 = time.monotonic()
     done: list[Any] = []
-    with Rig(runtime, options) as rig, click.progressbar(
-            length=options.episodes, label=f"{label} {Path(bundle).name}", file=sys.stderr,
-            item_show_func=lambda _: f"CR {sum(r.completed for r in done) / max(len(done), 1):.0%}"
-            if done else "") as bar:
+    progress = click.progressbar(
+        length=options.episodes, label=f"{label} {Path(bundle).name}", file=sys.stderr, show_eta=True,
+        item_show_func=lambda _: f"CR {sum(r.completed for r in done) / max(len(done), 1):.0%}"
+        if done else "") if bar else contextlib.nullcontext()
+    with Rig(runtime, options) as rig, progress as shown:
         def step(result: Any) -> None:
             done.append(result)
-            bar.update(1, result)
+            if shown is not None:
+                shown.update(1, result)
         rig.run(progress=step)
     return done, time.monotonic() - t0
 

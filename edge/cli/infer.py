@@ -9,6 +9,8 @@ from typing import Any
 
 import click
 
+from edge.cli.options import action_source_option, joined, providers_option
+
 # One rule for `infer` and `run`: the EyeVLA-sized decode is a chain of small matrix products, where
 # extra intra-op threads mostly wait on each other (tiny bundle, 2-core host: 31 ms a decision on 1
 # thread, 103 ms on 2, 79 ms on onnxruntime's default).
@@ -39,6 +41,16 @@ def _pose(text: str, option: str) -> tuple[float, float, float]:
     except ValueError:
         raise click.BadParameter(f"{text!r}: expected PAN,TILT,ZOOM, e.g. 0,0,0", param_hint=option) from None
     return pan, tilt, zoom
+
+
+def _usage(check: Any, value: Any, hint: str) -> Any:
+    """`check(value)`, its ClickException as a usage error naming `hint` (exit 2)."""
+    try:
+        return check(value)
+    except click.ClickException as exc:
+        if isinstance(exc, click.UsageError):
+            raise
+        raise click.BadParameter(exc.message, param_hint=hint) from None
 
 
 def read_image(path: str):
@@ -118,9 +130,9 @@ def _report(d: Any) -> str:
 @click.option("--json", "as_json", is_flag=True, help="Print the decision as JSON.")
 @click.option("--overlay", type=click.Path(dir_okay=False), default=None,
               help="Write the frame with the box and the post-action field of view here (PNG/JPEG).")
-@click.option("--action-source", type=click.Choice(["model", "geometry", "check"]), default="model",
-              show_default=True, help="Action from the model's tokens, from its box by the camera "
-                                      "geometry, or both compared (geometry/check need --calibration).")
+@action_source_option(default="model", help="Action from the model's tokens, from its box by the camera "
+                                             "geometry, or both compared (geometry/check need "
+                                             "--calibration).")
 @click.option("--calibration", type=click.Path(dir_okay=False), default=None,
               help="Calibration file giving the camera model (for geometry/check and the overlay).")
 @click.option("--tolerance", default="2.5,2.5,70", show_default=True,
@@ -131,9 +143,7 @@ def _report(d: Any) -> str:
 @click.option("--tilt-range", default=None, help="Reachable relative tilt LO:HI in degrees.")
 @click.option("--zoom-range", default=None, help="Reachable zoom increase LO:HI in zoom units.")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True, help=THREADS_HELP)
-@click.option("--provider", "--providers", "providers", multiple=True,
-              help="Execution providers, most preferred first: NAME:KEY=VALUE;...,NAME..., e.g. "
-                   "'cuda:device_id=0,cpu' (repeatable; no silent CPU fallback without cpu)  [default: cpu]")
+@providers_option
 @click.option("--no-spin", is_flag=True, help="Idle onnxruntime threads sleep instead of busy-waiting "
                                            "(faster when other processes share the cores).")
 @click.option("--no-forced-runs", is_flag=True, help="One decoder call per output token (for comparison).")
@@ -143,34 +153,59 @@ def _report(d: Any) -> str:
 @click.option("--seed", type=int, default=None, help="Sampling seed.")
 def infer(bundle_dir: str, image: str, instruction: str, as_json: bool, overlay: str | None,
           action_source: str, calibration: str | None, tolerance: str, pose: str, pan_range: str | None,
-          tilt_range: str | None, zoom_range: str | None, threads: int | None, providers: tuple[str, ...],
+          tilt_range: str | None, zoom_range: str | None, threads: int | None,
+          providers: tuple[tuple[str, ...], ...],
           no_spin: bool, no_forced_runs: bool, temperature: float, top_p: float, seed: int | None) -> None:
     """Decide once: bbox, action and timings for one image and one instruction."""
     from edge.inference.generate import Sampling
     from edge.inference.grammar import ActionLimits
+    from edge.inference.preprocess import check_instruction
     from edge.inference.reference import ReferenceBundleMissing, resolve_bundle
     from edge.inference.runtime import CheckTolerance, Runtime
 
-    frame = read_image(image)
-    overlay_suffix = _overlay_suffix(overlay)  # before the model runs: a bad name fails at once
+    # Every argument is checked before the model loads: a bad one is a usage error (exit 2).
+    try:
+        check_instruction(instruction)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--instruction") from None
+    frame = _usage(read_image, image, hint="--image")
+    overlay_suffix = _usage(_overlay_suffix, overlay, hint="--overlay")  # a bad name fails at once
     start = _pose(pose, "--pose")
     tol = _pose(tolerance, "--tolerance")
+    if action_source != "model" and calibration is None:
+        raise click.UsageError(f"--action-source {action_source} needs --calibration FILE (the camera "
+                               f"model); or use --action-source model")
     try:
         limits_given = any(r is not None for r in (pan_range, tilt_range, zoom_range))
         limits = ActionLimits(pan=_interval(pan_range, "--pan-range"),
                               tilt=_interval(tilt_range, "--tilt-range"),
                               zoom=_interval(zoom_range, "--zoom-range")) if limits_given else None
         sampling = Sampling(temperature, top_p, seed)
-        camera = None
-        if calibration is not None:
-            from edge.calibration.file import load_calibration
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    camera = None
+    if calibration is not None:
+        from edge.calibration.file import load_calibration
 
+        try:
             camera = load_calibration(calibration).camera_model()
-        if action_source != "model" and camera is None:
-            raise click.ClickException(f"--action-source {action_source} needs --calibration FILE (the "
-                                       f"camera model); or use --action-source model")
-        runtime = Runtime.load(resolve_bundle(bundle_dir), threads=threads, providers=list(providers) or None,
+        except (ValueError, OSError) as exc:
+            raise click.BadParameter(str(exc), param_hint="--calibration") from None
+    try:
+        bundle_path = resolve_bundle(bundle_dir)
+    except ReferenceBundleMissing as exc:
+        raise click.BadParameter(str(exc), param_hint="--bundle") from None
+    if not (Path(bundle_path) / "manifest.json").is_file():
+        raise click.BadParameter(f"{bundle_path} is not a bundle (no manifest.json); pass a directory from "
+                                 f"`eyevla-export build`, or reference", param_hint="--bundle")
+    try:
+        chosen = joined(providers)
+        runtime = Runtime.load(bundle_path, threads=threads, providers=list(chosen) if chosen else None,
                                forced_runs=not no_forced_runs, spin=not no_spin)
+        try:
+            runtime.prompt_ids(instruction)  # the bundle's own checks (its special tokens) too
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--instruction") from None
         w, h = runtime.input_size
         if (frame.shape[1], frame.shape[0]) != (w, h):
             same_aspect = abs(frame.shape[1] * h - frame.shape[0] * w) <= max(w, h)
@@ -181,7 +216,7 @@ def infer(bundle_dir: str, image: str, instruction: str, as_json: bool, overlay:
         decision = runtime.decide(frame, instruction, limits=limits, action_source=action_source,
                                   camera=camera, pose=start, sampling=sampling,
                                   tolerance=CheckTolerance(*tol))
-    except (ValueError, ReferenceBundleMissing) as exc:  # BundleError, CalibrationFileError, bad input
+    except ValueError as exc:  # BundleError (a broken bundle), ProviderError, a frame it cannot use
         raise click.ClickException(str(exc)) from exc
     if overlay is not None:
         import cv2

@@ -16,6 +16,7 @@ from typing import Any
 import click
 
 from edge.cli.infer import THREADS_HELP, check_lines
+from edge.cli.options import action_source_option, joined, providers_option
 
 WARM_INSTRUCTION = "Look at the object in the centre."
 
@@ -168,18 +169,6 @@ def _config_from(config_path: str | None, options: dict[str, Any]) -> Any:
 
 
 # ---------------------------------------------------------------------- eyevla-edge run
-class _List(click.ParamType):
-    """`A,B,C` -> ("A", "B", "C")."""
-
-    name = "LIST"
-
-    def convert(self, value: Any, param: Any, ctx: Any) -> Any:
-        if isinstance(value, tuple):
-            return value
-        items = tuple(v.strip() for v in str(value).split(",") if v.strip())
-        return items or self.fail(f"{value!r} names nothing; e.g. CPUExecutionProvider", param, ctx)
-
-
 class _Numbers(click.ParamType):
     """`1,2` (or `1:2`) -> (1.0, 2.0): exactly `n` numbers; the config checks their meaning."""
 
@@ -213,7 +202,7 @@ class _Numbers(click.ParamType):
               help="TOML config  [default: /etc/eyevla/edge.toml when it exists]")
 @click.option("--start-pose", type=click.Choice(["home", "wide", "current"]), help="Pose a look starts from.")
 @click.option("--home-on-start", type=click.Choice(["auto", "always", "never"]), help="Home at start-up.")
-@click.option("--action-source", type=click.Choice(["model", "geometry", "check"]), help="Default source.")
+@action_source_option(help="Default action source  [default: model]")
 @click.option("--park/--no-park", default=None, help="Park at home_pose on shutdown  [default: park]")
 @click.option("--threads", type=int, help=THREADS_HELP + "  [default: 1]")
 @click.option("--queue-size", type=int, help="Requests that may wait for the mount  [default: 4]")
@@ -222,9 +211,7 @@ class _Numbers(click.ParamType):
 @click.option("--log-level", type=click.Choice(["debug", "info", "warning", "error"]),
               help="Log level  [default: info]")
 @click.option("--debug-faults", is_flag=True, default=None, help="Allow POST /v1/debug/fault (sim:// only).")
-@click.option("--providers", type=_List(), help="Execution providers, most preferred first: "
-              "NAME:KEY=VALUE;KEY=VALUE,NAME..., e.g. 'cuda:device_id=0,cpu' (no silent CPU fallback "
-              "without cpu)  [default: cpu]")
+@providers_option
 @click.option("--token", help="Bearer token the API requires  [default: none]")
 @click.option("--allow-remote/--no-allow-remote", default=None,
               help="Allow --listen beyond localhost  [default: no]")
@@ -244,6 +231,7 @@ def run(config_path: str | None, wait_for_port_s: float, **options: Any) -> None
     """Run the daemon: camera -> model -> mount, serving the local HTTP API."""
     from edge.daemon.logs import log_event, setup_logging
 
+    options["providers"] = joined(options.get("providers"))  # None: the config file's, or the CPU
     config = _config_from(config_path, options)
     setup_logging(config.log_level)
     stop = threading.Event()
@@ -335,9 +323,8 @@ def _client_from(api: str | None, token: str | None, config_path: str | None, ti
 @click.option("--no-execute", is_flag=True, help="Decide only; do not move.")
 @click.option("--start-pose", type=click.Choice(["home", "wide", "current"]),
               help="Pose the look starts from  [default: the daemon's start_pose]")
-@click.option("--action-source", type=click.Choice(["model", "geometry", "check"]),
-              help="Action from the model, from its box by the geometry, or both compared (check "
-                   "prints both and their difference)  [default: the daemon's action_source]")
+@action_source_option(help="Action from the model, from its box by the geometry, or both compared (check "
+                           "prints both and their difference)  [default: the daemon's action_source]")
 @click.option("--save", type=click.Path(dir_okay=False), help="Save the after-frame (JPEG) here.")
 @click.option("--json", "as_json", is_flag=True, help="Print the daemon's whole JSON answer.")
 @click.option("--timeout-s", type=float, default=60.0, show_default=True,

@@ -16,6 +16,8 @@ from edge.eval.score import AXES, EpisodeResult, table
 WORST = 8
 _TILE = (320, 240)  # one view in the contact sheet, pixels
 GREEN, RED, YELLOW = (60, 200, 60), (40, 40, 230), (0, 215, 255)
+LEGEND = (("true box (before)", GREEN), ("model's box (before)", RED), ("true box (after)", YELLOW))
+_LEGEND_H = 28  # the legend strip above the rows, pixels
 
 
 def write_report(out_dir: str | Path, options: dict[str, Any], summary: dict[str, Any],
@@ -68,7 +70,8 @@ def histogram(values: Sequence[float], title: str, bins: int = 20,
 
 
 def contact_sheet(results: Sequence[EpisodeResult]) -> np.ndarray:
-    """Before (true box green, model box red) and after (true box yellow) views, one row an episode."""
+    """Before (true box green, model box red) and after (true box yellow) views, one row an episode,
+    under a legend strip naming the colours."""
     tw, th = _TILE
     rows = []
     for r in results:
@@ -80,7 +83,19 @@ def contact_sheet(results: Sequence[EpisodeResult]) -> np.ndarray:
         text = f"#{r.episode.index} {r.episode.label} {'MET' if r.completed else 'not met'}"
         cv2.putText(row, text, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 2, cv2.LINE_AA)
         rows.append(row)
-    return np.vstack(rows) if rows else np.full((th, 2 * tw, 3), 255, np.uint8)
+    body = np.vstack(rows) if rows else np.full((th, 2 * tw, 3), 255, np.uint8)
+    return np.vstack([legend_strip(body.shape[1]), body])
+
+
+def legend_strip(width: int) -> np.ndarray:
+    """A white strip naming the contact sheet's box colours (left view: before, right view: after)."""
+    strip = np.full((_LEGEND_H, width, 3), 255, np.uint8)
+    x = 8
+    for text, colour in LEGEND:
+        cv2.rectangle(strip, (x, 8), (x + 16, 20), colour, 2)
+        cv2.putText(strip, text, (x + 22, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+        x += 30 + cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.42, 1)[0][0]
+    return strip
 
 
 def _boxed(img: np.ndarray, boxes: Sequence[tuple[Any, tuple[int, int, int]]]) -> np.ndarray:
@@ -109,8 +124,8 @@ def _markdown(options: dict[str, Any], summary: dict[str, Any], worst: Sequence[
                   f"{c['same_verdict']:.1%}", ""]
     lines += ["| stage | p50 ms | p95 ms |", "|---|---|---|"]
     lines += [f"| {k} | {v['p50']} | {v['p95']} |" for k, v in summary["latency_ms"].items()]
-    lines += ["", "## Worst episodes (worst.png)", "", "| # | instruction | IoU | |pan| ° | |tilt| ° | met |",
-              "|---|---|---|---|---|---|"]
+    lines += ["", "## Worst episodes (worst.png)", "",
+              "| # | instruction | IoU | pan error ° | tilt error ° | met |", "|---|---|---|---|---|---|"]
     lines += [f"| {r.episode.index} | {r.episode.instruction} | {r.iou:.2f} | {r.abs_error['pan_deg']:.2f} | "
               f"{r.abs_error['tilt_deg']:.2f} | {'yes' if r.completed else 'no'} |" for r in worst]
     lines += ["", "Histograms: hist_pan.png, hist_tilt.png, hist_zoom.png.", ""]

@@ -124,7 +124,7 @@ def test_the_api_validates_max_looks():
 
 
 @pytest.mark.parametrize("args, words", [
-    (["--action-source", "magic"], "--action-source 'magic' is unknown"),
+    (["--action-source", "magic"], "'magic' is not one of 'model', 'geometry', 'check', 'oracle'"),
     (["--max-looks", "0"], "max_looks = 0"),
     (["--episodes", "0"], "--episodes 0"),
     (["--camera", "sim:generate?seed=1"], "drop seed="),

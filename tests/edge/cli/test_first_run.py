@@ -1,0 +1,116 @@
+"""The rough edges a first run hits: eval's progress bar, the report's table and legend, one spelling of
+the shared options, exit code 2 for bad arguments, `look` printing each look and a clamped geometry
+action, the messages. Runs on the shipped reference bundle (no torch)."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from edge.cli.main import main
+from edge.eval.run import EvalOptions, Rig
+from edge.inference.reference import REFERENCE_CAMERA_SPEC, resolve_bundle
+from edge.inference.runtime import Runtime
+
+
+@pytest.fixture(scope="module")
+def reference_runtime():
+    return Runtime.load(resolve_bundle("reference"), threads=1, spin=False)
+
+
+@pytest.fixture(scope="module")
+def oracle_results(reference_runtime):
+    with Rig(reference_runtime, EvalOptions(episodes=2, action_source="oracle",
+                                            camera_spec=REFERENCE_CAMERA_SPEC)) as rig:
+        return rig.run()
+
+
+class _Tty(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+# ---------------------------------------------------------------------------------------------- eval
+def test_the_progress_bar_is_drawn_only_on_a_terminal_and_never_with_quiet():
+    from edge.cli.eval import show_progress
+
+    assert show_progress(False, _Tty()) is True
+    assert show_progress(True, _Tty()) is False
+    assert show_progress(False, io.StringIO()) is False
+
+
+def test_eval_off_a_terminal_writes_no_progress_lines():
+    got = CliRunner().invoke(main, ["eval", "--episodes", "1", "--action-source", "oracle"])
+    assert got.exit_code == 0, got.output
+    assert "reference_bundle" not in got.stderr and got.stderr.strip() == ""
+    quiet = CliRunner().invoke(main, ["eval", "--episodes", "1", "--action-source", "oracle", "--quiet"])
+    assert quiet.exit_code == 0 and quiet.stderr.strip() == ""
+
+
+def test_the_report_tables_are_valid_markdown_and_the_sheet_has_a_legend(oracle_results, tmp_path):
+    from edge.eval.report import GREEN, RED, YELLOW, write_report
+    from edge.eval.score import summarise
+
+    write_report(tmp_path, {"action_source": "oracle"}, summarise(oracle_results, model_decoded=False),
+                 oracle_results)
+    text = (tmp_path / "report.md").read_text()
+    for block in text.split("\n\n"):
+        rows = [line for line in block.splitlines() if line.startswith("|")]
+        if rows:  # every row of a table has as many cells as its header
+            assert len({row.count("|") for row in rows}) == 1, block
+    sheet = cv2.imread(str(tmp_path / "worst.png"))
+    strip = sheet[:28]  # the legend strip above the rows: each box colour drawn (JPEG-free PNG: exact)
+    for colour in (GREEN, RED, YELLOW):
+        assert np.all(strip == colour, axis=-1).any(), colour
+
+
+# ---------------------------------------------------------------------------------------------- options
+def test_every_command_spells_providers_and_action_source_the_same():
+    import click
+
+    from edge.cli.options import PROVIDERS_METAVAR
+
+    for name in ("run", "infer", "eval"):
+        opt = next(p for p in main.commands[name].params if p.name == "providers")
+        assert "--providers" in opt.opts and opt.metavar == PROVIDERS_METAVAR, name
+    for name in ("run", "infer", "eval", "look", "demo"):
+        opt = next(p for p in main.commands[name].params if p.name == "action_source")
+        assert isinstance(opt.type, click.Choice), name
+
+
+@pytest.mark.parametrize("args", [
+    ["infer", "--image", "/nonexistent.png", "--instruction", "find the cup"],
+    ["infer", "--image", "{image}", "--instruction", "   "],
+    ["infer", "--image", "{image}", "--instruction", "find the cup", "--action-source", "check"],
+    ["infer", "--image", "{image}", "--instruction", "find the cup", "--providers", "nosuch"],
+    ["eval", "--providers", "cuda:bad"],
+    ["run", "--port", "sim://", "--providers", ""],
+    ["eval", "--action-source", "magic"],
+])
+def test_bad_arguments_exit_2_in_every_command(args, tmp_path):
+    image = tmp_path / "frame.png"
+    cv2.imwrite(str(image), np.zeros((168, 224, 3), np.uint8))
+    got = CliRunner().invoke(main, [a.format(image=image) for a in args])
+    assert got.exit_code == 2, got.output
+
+
+def test_infer_rejects_an_empty_instruction_before_the_resize_note(tmp_path):
+    image = tmp_path / "big.png"
+    cv2.imwrite(str(image), np.zeros((480, 640, 3), np.uint8))  # another size than the bundle's input
+    got = CliRunner().invoke(main, ["infer", "--image", str(image), "--instruction", " "])
+    assert got.exit_code == 2 and "instruction is empty" in got.output
+    assert "resized" not in got.output
+
+
+def test_infer_takes_the_providers_syntax(tmp_path):
+    image = tmp_path / "frame.png"
+    cv2.imwrite(str(image), np.zeros((168, 224, 3), np.uint8))
+    got = CliRunner().invoke(main, ["infer", "--image", str(image), "--instruction", "find the cup",
+                                    "--providers", "cpu", "--json"])
+    assert got.exit_code == 0, got.output
+    assert json.loads(got.output)["action_source"] == "model"
