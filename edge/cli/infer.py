@@ -89,16 +89,30 @@ def _format_action(action: Any) -> str:
     return f"pan {a['pan_deg']:+.1f}°  tilt {a['tilt_deg']:+.1f}°  zoom {a['zoom_units']:+.0f} units"
 
 
-def check_lines(model: Any, geometry: Any, delta: Any, disagreement: Any, width: int = 10) -> list[str]:
+def check_lines(model: Any, geometry: Any, delta: Any, disagreement: Any, width: int = 10,
+                wanted: Any = None, clamped: Any = ()) -> list[str]:
     """The model's and the geometry's action and their difference (check mode), as `infer` prints them
-    and `look` too; Actions or their JSON dicts. Nothing without a geometry action."""
+    and `look` too; Actions or their JSON dicts. Nothing without a geometry action. `wanted`/`clamped`:
+    what the geometry wanted on the axes the action range or the live limits cut (said, never silent)."""
     if geometry is None or model is None:
         return []
     lines = [f"{'model':<{width}}{_format_action(model)}", f"{'geometry':<{width}}{_format_action(geometry)}"]
+    lines += clamp_lines(wanted, clamped, width)
     if delta is not None:
         verdict = f"DISAGREE on {', '.join(disagreement)}" if disagreement else "agree within tolerance"
         lines.append(f"{'delta':<{width}}{_format_action(delta)}   {verdict}")
     return lines
+
+
+def clamp_lines(wanted: Any, clamped: Any, width: int = 10) -> list[str]:
+    """One line saying on which axes the geometry's action was clamped, and what it wanted."""
+    if not clamped or wanted is None:
+        return []
+    w = wanted if isinstance(wanted, dict) else wanted.as_dict()
+    units = {"pan": ("pan_deg", "°"), "tilt": ("tilt_deg", "°"), "zoom": ("zoom_units", " units")}
+    parts = [f"{axis} {w[units[axis][0]]:+.1f}{units[axis][1]}" for axis in clamped]
+    return [f"{'':<{width}}CLAMPED: the geometry wanted {', '.join(parts)}, beyond the action range or the "
+            f"mount's soft limits from this pose"]
 
 
 def _report(d: Any) -> str:
@@ -111,7 +125,10 @@ def _report(d: Any) -> str:
         f"action    {_format_action(d.action)}   (source: {d.action_source})",
     ]
     delta = d.action_delta if d.action_source == "check" else None
-    lines += check_lines(d.model_action, d.geometry_action, delta, d.disagreement)
+    if d.action_source == "geometry":
+        lines += clamp_lines(d.geometry_wanted, d.geometry_clamped)
+    lines += check_lines(d.model_action, d.geometry_action, delta, d.disagreement,
+                         wanted=d.geometry_wanted, clamped=d.geometry_clamped)
     lines += [
         f"output    {d.text}",
         f"decoder   {d.decoder_calls} calls for {len(d.tokens)} output tokens ({d.sampled_tokens} sampled, "

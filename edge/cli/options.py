@@ -12,8 +12,8 @@ from typing import Any
 import click
 
 PROVIDERS_METAVAR = "NAME[:KEY=VALUE;...],..."
-PROVIDERS_HELP = ("Execution providers, most preferred first, comma-separated, each NAME[:KEY=VALUE;...] "
-                  "(cpu, cuda, tensorrt/trt, openvino/ov or onnxruntime's full name), e.g. "
+PROVIDERS_HELP = ("Execution providers, most preferred first, comma-separated, each NAME:KEY=VALUE;... "
+                  "or NAME (cpu, cuda, tensorrt/trt, openvino/ov or onnxruntime's full name), e.g. "
                   "'cuda:device_id=0,cpu'; repeating the option appends. No silent CPU fallback "
                   "without cpu  [default: cpu]")
 

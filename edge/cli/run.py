@@ -15,7 +15,7 @@ from typing import Any
 
 import click
 
-from edge.cli.infer import THREADS_HELP, check_lines
+from edge.cli.infer import THREADS_HELP, check_lines, clamp_lines
 from edge.cli.options import action_source_option, joined, providers_option
 
 WARM_INSTRUCTION = "Look at the object in the centre."
@@ -359,27 +359,48 @@ def look(instruction: str, api: str | None, token: str | None, config_path: str 
         click.echo(f"saved {save}")
 
 
+STOPPED_BY = {"criterion": "the model's own box met the completion criterion, so it did not move again",
+              "max_looks": "--max-looks reached; the last look moved"}
+
+
 def describe_look(got: dict[str, Any]) -> str:
-    """A few human lines for one /v1/look answer."""
+    """A few human lines for one /v1/look answer; for a re-look each look's box, action and pose, then
+    the sequence's verdict."""
+    looks = got.get("looks")
+    if not looks:
+        lines = _one_look(got)
+    else:
+        lines = []
+        for i, one in enumerate(looks, 1):
+            lines.append(f"look {i}/{len(looks)}")
+            lines += ["  " + line for line in _one_look(one)]
+        stopped = got.get("stopped_by", "")
+        lines.append(f"looks    {got['n_looks']} (stopped by {stopped}: {STOPPED_BY.get(stopped, stopped)}); "
+                     f"final pose {_pose(got['final_pose'])}")
+    t = got.get("timings_ms", {})
+    lines.append("timings  " + "  ".join(f"{k} {v:.0f} ms" for k, v in t.items()))
+    return "\n".join(lines)
+
+
+def _one_look(got: dict[str, Any]) -> list[str]:
     d = got["decision"]
     a = d.get("action", {})
     lines = [f"box      {_box(d.get('bbox'))} (camera-frame pixels)",
              f"action   pan {a.get('pan_deg', 0):+.1f}°  tilt {a.get('tilt_deg', 0):+.1f}°  "
              f"zoom {a.get('zoom_units', 0):+.0f} units"]
+    if d.get("action_source") == "geometry":
+        lines += clamp_lines(d.get("geometry_wanted"), d.get("geometry_clamped"), width=9)
     if d.get("action_source") == "check":  # as `infer` prints it: both actions and their difference
         lines += check_lines(d.get("model_action"), d.get("geometry_action"), d.get("action_delta"),
-                             d.get("disagreement") or (), width=9)
+                             d.get("disagreement") or (), width=9, wanted=d.get("geometry_wanted"),
+                             clamped=d.get("geometry_clamped") or ())
     if got.get("executed"):
         clamped = got["move"].get("clamped") or []
         note = f"  ({'; '.join(clamped)})" if clamped else ""
         lines.append(f"moved to {_pose(got['final_pose'])}{note}")
     else:
         lines.append(f"not moved; pose {_pose(got['final_pose'])}")
-    if "looks" in got:  # a re-look (max_looks > 1): the box and action above are the last look's
-        lines.append(f"looks    {got['n_looks']} (stopped by {got['stopped_by']})")
-    t = got.get("timings_ms", {})
-    lines.append("timings  " + "  ".join(f"{k} {v:.0f} ms" for k, v in t.items()))
-    return "\n".join(lines)
+    return lines
 
 
 def _box(bbox: Any) -> str:

@@ -120,6 +120,10 @@ class Decision:
     resized: bool
     timings: Timings
     limits: ActionLimits | None = field(default=None)
+    # Axes on which the geometry's action was cut to the codec range or the live limits: what it
+    # wanted, before the cut (None when nothing was cut or there is no geometric action).
+    geometry_wanted: Action | None = field(default=None)
+    geometry_clamped: tuple[str, ...] = field(default=())
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready summary (what `eyevla-edge infer --json` prints)."""
@@ -131,6 +135,7 @@ class Decision:
             "action": act(self.action), "action_source": self.action_source,
             "model_action": act(self.model_action), "geometry_action": act(self.geometry_action),
             "action_delta": act(self.action_delta), "disagreement": list(self.disagreement),
+            "geometry_clamped": list(self.geometry_clamped), "geometry_wanted": act(self.geometry_wanted),
             "text": self.text, "tokens": list(self.tokens), "decoder_calls": self.decoder_calls,
             "sampled_tokens": self.sampled_tokens, "forced_tokens": self.forced_tokens,
             "prompt_tokens": self.prompt_tokens, "frame_size": list(self.frame_size),
@@ -387,10 +392,13 @@ class Runtime:
         x2, y2 = prepared.to_frame_xy(out.bbox[2], out.bbox[3])
         bbox = (x1, y1, x2, y2)
         model_action = out.action
-        geo = delta = None
+        geo = delta = wanted = None
         flagged: tuple[str, ...] = ()
+        clamped: tuple[str, ...] = ()
         if action_source != "model":
-            geo = self.geometric_action(bbox, camera, prepared.frame_size, pose, limits)
+            wanted, geo = self._geometric(bbox, camera, prepared.frame_size, pose, limits)
+            clamped = clamped_axes(wanted, geo, self.vocabulary)
+            wanted = wanted if clamped else None
             delta = Action(*(round(model_action.value(a) - geo.value(a), 6) for a in AXES))
             if action_source == "check":
                 flagged = tuple((tolerance or CheckTolerance()).exceeded(delta))
@@ -405,18 +413,32 @@ class Runtime:
                         decoder_calls=result.decoder_calls, sampled_tokens=result.sampled_tokens,
                         forced_tokens=result.forced_tokens, prompt_tokens=len(gen.prompt_ids),
                         frame_size=prepared.frame_size, input_size=prepared.input_size,
-                        resized=prepared.resized, timings=timings, limits=limits)
+                        resized=prepared.resized, timings=timings, limits=limits,
+                        geometry_wanted=wanted, geometry_clamped=clamped)
 
     def geometric_action(self, bbox_frame: Sequence[float], camera: Any, frame_size: tuple[int, int],
                          pose: Any = (0.0, 0.0, 0.0), limits: ActionLimits | None = None) -> Action:
         """The action that centres and magnifies `bbox_frame` (camera-frame pixels) by the camera
         geometry, rounded to the codec's resolution and kept inside the codec range and `limits`."""
+        return self._geometric(bbox_frame, camera, frame_size, pose, limits)[1]
+
+    def _geometric(self, bbox_frame: Sequence[float], camera: Any, frame_size: tuple[int, int],
+                   pose: Any, limits: ActionLimits | None) -> tuple[Action, Action]:
+        """(what the geometry wants, that action fitted into the codec and `limits`)."""
         from edge.geometry import bbox_to_action
 
         if (camera.width_px, camera.height_px) != tuple(frame_size):
             camera = camera.scaled_to(*frame_size)
         raw = bbox_to_action(bbox_frame, camera, pose)
-        return fit_action(raw, self.vocabulary, limits)
+        return raw, fit_action(raw, self.vocabulary, limits)
+
+
+def clamped_axes(wanted: Action, fitted: Action, vocabulary) -> tuple[str, ...]:
+    """The axes on which `fitted` differs from `wanted` by more than the codec's rounding (half a
+    resolution step): those the codec range or the live limits cut."""
+    def cut(axis: str) -> bool:
+        return abs(wanted.value(axis) - fitted.value(axis)) > vocabulary.axes[axis].resolution / 2 + 1e-9
+    return tuple(axis for axis in AXES if cut(axis))
 
 
 def fit_action(action: Action, vocabulary, limits: ActionLimits | None = None) -> Action:

@@ -114,3 +114,45 @@ def test_infer_takes_the_providers_syntax(tmp_path):
                                     "--providers", "cpu", "--json"])
     assert got.exit_code == 0, got.output
     assert json.loads(got.output)["action_source"] == "model"
+
+
+# ---------------------------------------------------------------------------------------------- look
+def _look(box, pan, pose_pan, executed=True):
+    return {"decision": {"bbox": box, "action": {"pan_deg": pan, "tilt_deg": 0.0, "zoom_units": 0.0},
+                         "action_source": "model"},
+            "executed": executed, "move": {"clamped": []},
+            "final_pose": {"pan_deg": pose_pan, "tilt_deg": 0.0, "zoom_units": 0.0},
+            "timings_ms": {"total": 10.0}}
+
+
+def test_look_with_max_looks_prints_each_look_then_the_verdict():
+    from edge.cli.run import describe_look
+
+    first, second = _look([10, 10, 50, 50], 12.5, 12.5), _look([90, 60, 150, 120], -3.0, 9.5)
+    text = describe_look({**second, "looks": [first, second], "n_looks": 2, "stopped_by": "max_looks"})
+    assert "look 1/2" in text and "look 2/2" in text
+    assert "(10, 10, 50, 50)" in text and "(90, 60, 150, 120)" in text  # both boxes
+    assert "pan +12.5°" in text and "pan -3.0°" in text  # both actions
+    assert "moved to pan +12.5°" in text and "moved to pan +9.5°" in text  # both poses
+    assert text.count("looks    2 (stopped by max_looks") == 1
+
+
+def test_a_clamped_geometry_action_is_said_in_check_mode(reference_runtime):
+    from edge.camera.open import open_camera
+    from edge.cli.run import describe_look
+    from edge.daemon.frames import decision_to_dict
+    from edge.inference.grammar import ActionLimits
+
+    camera = open_camera(f"{REFERENCE_CAMERA_SPEC}&seed=1")
+    frame = camera.read_latest().image
+    free = reference_runtime.decide(frame, "Look at the lamp.", action_source="check",
+                                    camera=camera.camera_model)
+    assert free.geometry_clamped == () and free.geometry_wanted is None
+    tight = ActionLimits(pan=(-0.2, 0.2), tilt=(-0.2, 0.2), zoom=(0.0, 1.0))
+    cut = reference_runtime.decide(frame, "Look at the lamp.", action_source="check",
+                                   camera=camera.camera_model, limits=tight)
+    assert cut.geometry_clamped and cut.geometry_wanted is not None
+    answer = {**_look(list(cut.bbox), 0.0, 0.0), "decision": decision_to_dict(cut)}
+    text = describe_look(answer)
+    assert "CLAMPED: the geometry wanted" in text and cut.geometry_clamped[0] in text.split("CLAMPED")[1]
+    camera.close()
