@@ -366,12 +366,9 @@ class Mount(abc.ABC):
         Blocks until idle (or `timeout` s, `MountTimeout`) unless wait=False; then call `wait_idle`
         with the result's `deadline`. timeout None: the move's `move_deadline`.
         """
-        requested = {"pan": pan, "tilt": tilt, "zoom": zoom}
         with self._lock:
-            moving = [a for a in AXES if requested[a] is not None]
-            current = self.position() if len(moving) < len(AXES) else None
-            target = Pose(*(float(v) if v is not None else current.value(a) for a, v in requested.items()))
-            return self._execute(target, moving, clamp=clamp, wait=wait, timeout=timeout, start=current)
+            target, moving, start = self._target_of(pan, tilt, zoom, relative=False)
+            return self._execute(target, moving, clamp=clamp, wait=wait, timeout=timeout, start=start)
 
     def move_by(
         self,
@@ -387,15 +384,35 @@ class Mount(abc.ABC):
 
         The target (current + delta) is checked against the soft limits before anything is sent.
         """
-        deltas = {"pan": float(pan), "tilt": float(tilt), "zoom": float(zoom)}
-        for axis, d in deltas.items():
-            if not math.isfinite(d):
-                raise MountConfigError(f"{axis} step must be a finite number, got {d}")
         with self._lock:
+            target, moving, start = self._target_of(pan, tilt, zoom, relative=True)
+            return self._execute(target, moving, clamp=clamp, wait=wait, timeout=timeout, start=start)
+
+    def planned_move(self, pan: float | None, tilt: float | None, zoom: float | None, *, relative: bool,
+                     clamp: bool = False) -> tuple[Pose, Deadline]:
+        """What `move_by` (relative) or `move_to` would do, sending nothing: the target after the soft-limit
+        check (LimitError as they raise it) and the move's deadline from the current pose."""
+        with self._lock:
+            target, moving, start = self._target_of(pan, tilt, zoom, relative=relative)
+            checked = self.check_target(target, moving=moving, clamp=clamp).target
+            return checked, self.move_deadline(checked, start if start is not None else self.position())
+
+    def _target_of(self, pan: float | None, tilt: float | None, zoom: float | None, *, relative: bool
+                   ) -> tuple[Pose, list[str], Pose | None]:
+        """(target, moving axes, start pose or None when every axis is given absolutely)."""
+        values = {"pan": pan, "tilt": tilt, "zoom": zoom}
+        if relative:
+            deltas = {a: float(v or 0.0) for a, v in values.items()}
+            for axis, d in deltas.items():
+                if not math.isfinite(d):
+                    raise MountConfigError(f"{axis} step must be a finite number, got {d}")
             current = self.position()
-            moving = [a for a in AXES if deltas[a] != 0.0]
             target = Pose(*(current.value(a) + deltas[a] for a in AXES))
-            return self._execute(target, moving, clamp=clamp, wait=wait, timeout=timeout, start=current)
+            return target, [a for a in AXES if deltas[a] != 0.0], current
+        moving = [a for a in AXES if values[a] is not None]
+        current = self.position() if len(moving) < len(AXES) else None
+        target = Pose(*(float(v) if v is not None else current.value(a) for a, v in values.items()))
+        return target, moving, current
 
     def _execute(
         self, target: Pose, moving: list[str], *, clamp: bool, wait: bool, timeout: float | None,

@@ -23,6 +23,9 @@ class Job:
     result: dict[str, Any] | None = None
     error: ServiceError | None = None
     moved: bool = False  # motion was sent: a failure owes a stop (a 422/409 sends no stray hold)
+    # the client's own deadline_s (None: the default): motion needing more than it is refused; it may
+    # exceed the config's deadline_s (the cap of everything else) for motion that needs the time
+    requested_deadline_s: float | None = None
 
     def remaining_s(self) -> float:
         return self.deadline - time.monotonic()

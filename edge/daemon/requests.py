@@ -25,6 +25,8 @@ class RequestHandlers:
         """Send one move, fire an armed debug fault while it runs, wait for idle within the deadline."""
         if self._stopped():  # a /v1/stop or a shutdown that landed before anything was sent
             raise Aborted(f"request {job.id} was stopped before its move", fix="send the request again")
+        _target, need = mount.planned_move(pan, tilt, zoom, relative=relative, clamp=clamp)
+        self._cover(job, float(self._floored(need)), f"the move of request {job.id}")
         if relative:
             result = mount.move_by(pan or 0.0, tilt or 0.0, zoom or 0.0, clamp=clamp, wait=False)
         else:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import math
 import queue
 import threading
 import time
@@ -235,8 +236,10 @@ class Service(RequestHandlers):
         limit = self.config.deadline_s
         if kind == "look":  # its decisions take what the model takes (measured at warm-up)
             limit += self.decision_allowance_s() * int(params.get("max_looks") or 1)
-        deadline_s = limit if deadline_s is None else min(float(deadline_s), limit)
-        job = Job(kind, params, time.monotonic() + deadline_s, id=next(self._ids))
+        requested = None if deadline_s is None else float(deadline_s)
+        deadline_s = limit if requested is None else min(requested, limit)
+        job = Job(kind, params, time.monotonic() + deadline_s, id=next(self._ids),
+                  requested_deadline_s=requested)
         try:
             self._queue.put_nowait(job)
         except queue.Full:
@@ -446,8 +449,32 @@ class Service(RequestHandlers):
         return derived.at_least(self.config.move_timeout_s)
 
     def _move_timeout(self, job: Job, deadline: float | None) -> float:
-        """The wait for one move of a request: its derived deadline, cut by the request's own."""
+        """The wait for one move of a request: its derived deadline, cut by the request's own (which
+        `_cover` has made long enough before the move was sent)."""
         return max(0.1, min(self._floored(deadline), job.remaining_s()))
+
+    def _cover(self, job: Job, need_s: float, what: str) -> None:
+        """Make the request's deadline cover motion the firmware says takes `need_s`, before it is sent.
+
+        A request without its own deadline_s gets the time on top of what it had left (as homing does);
+        one that set deadline_s is refused with the estimate (422, nothing moved): a move is never cut
+        halfway by a deadline that could not have covered it."""
+        left = job.remaining_s()
+        if need_s <= left:
+            return
+        if job.requested_deadline_s is not None:
+            asked_left = job.enqueued + job.requested_deadline_s - time.monotonic()
+            if need_s <= asked_left:  # the client asked for that long (above the config's cap)
+                job.deadline = job.enqueued + job.requested_deadline_s
+                return
+            raise ServiceError(
+                f"{what} needs up to {need_s:.1f} s by the firmware's rates and accelerations, more than the "
+                f"{max(asked_left, 0.0):.1f} s left of this request's deadline_s; nothing was moved",
+                code="deadline_too_short", http_status=422,
+                fix=f"send deadline_s of at least {math.ceil(need_s) + 1} for this motion alone, or leave "
+                    f"deadline_s out: the request then gets the time its motion needs")
+        job.deadline = max(job.deadline, time.monotonic()) + need_s
+        log_event("deadline_extended", id=job.id, what=what, need_s=round(need_s, 1))
 
     def _extend(self, job: Job, deadline_s: float) -> float:
         """Let a homing request run as long as the firmware needs (a cycle cut short ends in ALARM:6)."""

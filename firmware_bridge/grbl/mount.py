@@ -15,9 +15,11 @@ import contextlib
 import errno
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import serial
@@ -36,6 +38,7 @@ from firmware_bridge.errors import (
     PortBusy,
 )
 from firmware_bridge.grbl.axes import AxisMap
+from firmware_bridge.grbl.homing_proof import HomingProof
 from firmware_bridge.grbl.link import GrblLink, keep_dtr_on_close
 from firmware_bridge.grbl.probe import SwitchProbe
 from firmware_bridge.grbl.protocol import (
@@ -59,7 +62,7 @@ from firmware_bridge.ports import busy_message, permission_hint
 log = logging.getLogger(__name__)
 
 
-class GrblMount(SwitchProbe, SwitchRelease, GrblSession, GrblTiming, Mount):
+class GrblMount(SwitchProbe, SwitchRelease, HomingProof, GrblSession, GrblTiming, Mount):
     """A `Mount` driven by Grbl 1.1. Open with `GrblMount.open(url)` or `open_mount(url)`.
 
     `simulator` is the `GrblSimulator` when opened with `sim://` (else None).
@@ -75,8 +78,10 @@ class GrblMount(SwitchProbe, SwitchRelease, GrblSession, GrblTiming, Mount):
         retries: int = 5,
         poll_s: float = 0.02,
         origin: Mapping[str, float] | None = None,
+        state_dir: str | os.PathLike[str] | None = None,
     ) -> None:
         super().__init__(link.name, limits)
+        self.state_dir = Path(state_dir) if state_dir is not None else None
         self._limits_given = limits is not None
         if retries < 1:
             raise MountConfigError(f"retries must be at least 1, got {retries}")
@@ -124,7 +129,7 @@ class GrblMount(SwitchProbe, SwitchRelease, GrblSession, GrblTiming, Mount):
 
         simulator: a started `GrblSimulator` to open instead (`url` then only names the port;
         `open_mount` does this for `sim://?options`); owns_simulator: close it with the mount."""
-        known = {"reply_timeout_s", "status_timeout_s", "retries", "poll_s", "origin"}
+        known = {"reply_timeout_s", "status_timeout_s", "retries", "poll_s", "origin", "state_dir"}
         unknown = set(opts) - known
         if unknown:
             raise MountConfigError(
@@ -209,10 +214,9 @@ class GrblMount(SwitchProbe, SwitchRelease, GrblSession, GrblTiming, Mount):
             self._adopt_firmware_homing(board_restarted=booted)
 
     def _adopt_firmware_homing(self, board_restarted: bool) -> None:
-        """Take the homed state from the firmware: with homing enabled ($22=1) Grbl 1.1 starts in an
-        alarm lock and leaves it only by `$H` (or an explicit `$X`, which this bridge sends only in its
-        switch recovery, right before a `$H`), and a reset or power loss locks it again. So a board
-        that answers anything but Alarm on connect was homed and still knows its position."""
+        """Homed only with proof (`firmware_bridge.grbl.homing_proof`): Grbl keeps no homed flag, and
+        Idle on connect may be a board unlocked by `$X`, one whose $22=1 was set at run time, or one
+        built without HOMING_INIT_LOCK, each with a position nobody referenced."""
         if board_restarted:
             log.warning("%s: Grbl printed its start-up banner on connect: it has just booted, or it reset "
                         "when the port was opened (an Arduino resets on a DTR edge; this bridge keeps DTR up "
@@ -220,9 +224,18 @@ class GrblMount(SwitchProbe, SwitchRelease, GrblSession, GrblTiming, Mount):
                         "across reconnects on such a board, disable its auto-reset (a 10 uF capacitor from "
                         "RESET to GND, or the RESET-EN jumper)", self.port)
         state = self._status.state if self._status is not None else ""
-        if self._homing_enabled and state and state != "Alarm" and not self._needs_recovery:
-            self._homed = dict.fromkeys(AXES, True)
-            log.info("%s: the firmware is homed (state %s with $22=1): no homing needed", self.port, state)
+        if not (self._homing_enabled and state and state != "Alarm" and not self._needs_recovery):
+            return
+        proven = self._proven_homed_axes()
+        for axis in proven:
+            self._homed[axis] = True
+        if proven:
+            log.info("%s: still homed (%s): the board carries the homing marker this bridge set (G92 "
+                     "offset, cleared by any reset or power cycle)", self.port, ", ".join(proven))
+        else:
+            log.warning("%s: Grbl is %s but nothing proves it was homed since its last reset (Grbl keeps "
+                        "no homed flag: `$X`, a run-time $22=1 or a build without HOMING_INIT_LOCK leave "
+                        "it Idle, unreferenced): home before moving", self.port, state)
 
     def _identify(self) -> None:
         try:
@@ -352,6 +365,7 @@ class GrblMount(SwitchProbe, SwitchRelease, GrblSession, GrblTiming, Mount):
             self._alarm_code = None
             self._target = None
             self._read_status()
+            self._write_homing_proof()
 
     def _move_to_checked(self, target: Pose, moving: list[str]) -> None:
         words = " ".join(

@@ -121,6 +121,9 @@ class GrblSession:
     def _unhome(self) -> None:
         self._homed = dict.fromkeys(AXES, False)
 
+    def _write_homing_proof(self) -> None:
+        """Refresh the homing marker after a reset of ours (`HomingProof` in a `GrblMount`)."""
+
     def _on_lost(self) -> None:
         self._lost = self._link.lost or self._lost
         self._unhome()
@@ -370,7 +373,10 @@ class GrblSession:
             self._recover()
             assert self._status_after_recovery is not None
             return self._status_after_recovery
-        return self._read_status()
+        report = self._read_status()
+        if report.state == "Idle" and any(self._homed.values()):
+            self._write_homing_proof()  # our reset kept the position but cleared the G92 marker
+        return report
 
     def _alarm_error(self, during: str) -> FirmwareAlarm:
         if self._needs_recovery:

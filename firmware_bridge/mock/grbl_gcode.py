@@ -75,8 +75,9 @@ class GcodeMixin:
                 self._emit(format_setting(number, self.settings[number]))
             return "ok"
         if line == "$#":
-            for name in ("G54", "G55", "G56", "G57", "G58", "G59", "G28", "G30", "G92"):
+            for name in ("G54", "G55", "G56", "G57", "G58", "G59", "G28", "G30"):
                 self._emit(f"[{name}:0.000,0.000,0.000]")
+            self._emit(f"[G92:{','.join(f'{v:.3f}' for v in self._g92)}]")
             self._emit("[TLO:0.000]")
             self._emit("[PRB:0.000,0.000,0.000:0]")
             return "ok"
@@ -151,7 +152,10 @@ class GcodeMixin:
             if len(values) > 1:
                 return "error:25"
             if values:
-                target[i] = target[i] + values[0] if relative and not machine else values[0]
+                if relative and not machine:
+                    target[i] = target[i] + values[0]
+                else:  # absolute: work coordinates are machine + the G92 offset (G54 is 0 here)
+                    target[i] = values[0] + (0.0 if machine else self._g92[i])
         return target
 
     def _outside_travel(self, target: list[float]) -> bool:
@@ -164,9 +168,11 @@ class GcodeMixin:
         unsupported = set(words) - set("GMXYZFNP")
         if unsupported:
             return "error:20"
-        motion, machine = None, False
+        motion, machine, offset = None, False, None
         for g in words.get("G", []):
-            if g in (0.0, 1.0):
+            if g in (92.0, 92.1):
+                offset = g
+            elif g in (0.0, 1.0):
                 if motion is not None:
                     return "error:21"
                 motion = "G0" if g == 0 else "G1"
@@ -183,6 +189,8 @@ class GcodeMixin:
         for mcode in words.get("M", []):
             if mcode not in (0.0, 2.0, 5.0, 9.0, 30.0):
                 return "error:20"
+        if offset is not None:  # G92 / G92.1: the coordinate offset gc_init clears at every reset
+            return self._set_offset(words, offset, motion)
         if "F" in words:
             self._feed = words["F"][-1]
         if motion is not None:
@@ -203,6 +211,21 @@ class GcodeMixin:
         if len(self._planner) >= PLANNER_BLOCKS:
             return "wait"
         self._queue(_Block(self._motion_mode, target, self._feed), "Run")
+        return "ok"
+
+    def _set_offset(self, words: dict[str, list[float]], g: float, motion: str | None) -> str:
+        """G92 X.. Y.. Z..: the current position gets these work coordinates; G92.1 clears them."""
+        if motion is not None:
+            return "error:31"  # an axis command conflict: G92 is itself one
+        if g == 92.1:
+            self._g92 = [0.0, 0.0, 0.0]
+            return "ok"
+        if not any(letter in words for letter in "XYZ"):
+            return "error:26"
+        for i, letter in enumerate("XYZ"):
+            if letter in words:
+                self._g92[i] = self._pos[i] - words[letter][0]
+        self._reports = 0  # Grbl refreshes WCO in the next report after a change
         return "ok"
 
     def _jog(self, text: str) -> str:

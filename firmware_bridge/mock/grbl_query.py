@@ -25,7 +25,7 @@ def simulator_from_query(query: Mapping[str, Iterable[str]] | Mapping[str, str])
     """Build a simulator from `sim://?...` options: fast=1, rate, accel, seek, feed, pulloff,
     backlash (all axes) or backlash_pan/_tilt/_zoom, switch_travel_pan/_tilt/_zoom (distance
     between an axis's switches, default $13x), delay (reply delay s), homing=0|1 ($22),
-    and `sN=value` for any Grbl setting $N."""
+    init_lock=0|1 (built with HOMING_INIT_LOCK, default 1), and `sN=value` for any Grbl setting $N."""
     kwargs: dict[str, Any] = {}
     settings: dict[int, float] = {}
     backlash: dict[str, float] = {}
@@ -51,12 +51,14 @@ def simulator_from_query(query: Mapping[str, Iterable[str]] | Mapping[str, str])
             delay = number
         elif key == "homing":
             settings[22] = number
+        elif key == "init_lock":
+            kwargs["homing_init_lock"] = bool(number)
         elif re.fullmatch(r"s\d+", key):
             settings[int(key[1:])] = number
         else:
             raise MountConfigError(
                 f"unknown sim:// option {key!r}: use fast, rate, accel, seek, feed, pulloff, backlash, "
-                f"backlash_<axis>, switch_travel_<axis>, delay, homing or s<N> (a Grbl setting)"
+                f"backlash_<axis>, switch_travel_<axis>, delay, homing, init_lock or s<N> (a Grbl setting)"
             )
     sim = GrblSimulator(settings=settings, backlash=backlash, switch_travel=switch_travel, **kwargs)
     sim.faults.reply_delay_s = delay

@@ -88,6 +88,8 @@ class GrblSimulator(GcodeMixin, MotionMixin):
     two limit switches (mm; default $13x): the physical travel, which calibration's switch probe
     measures. link: also create this symlink to the pty. event_scale: factor on the firmware's alarm
     delays (`RESET_TO_CONTINUE_DELAY_S`, `BANNER_DELAY_S`; default 1, or FAST_EVENT_SCALE when fast).
+    homing_init_lock: the firmware was built with HOMING_INIT_LOCK (the default config): with $22=1 it
+    powers up in Alarm; without it, or after `$X`, it is Idle with an unreferenced position.
     """
 
     def __init__(
@@ -107,6 +109,7 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         tick_s: float = 0.002,
         seed: int = 0,
         event_scale: float | None = None,
+        homing_init_lock: bool = True,
     ) -> None:
         s = dict(DEFAULT_SETTINGS)
         if fast:
@@ -129,6 +132,7 @@ class GrblSimulator(GcodeMixin, MotionMixin):
                 raise MountConfigError(f"mock setting ${number} is not a Grbl 1.1 setting")
             s[number] = float(value)
         self.settings = s
+        self.homing_init_lock = homing_init_lock
         self.faults = Faults()
         # the real firmware's alarm delays (grbl_model) are multiplied by this
         self.event_scale = (FAST_EVENT_SCALE if fast else 1.0) if event_scale is None else float(event_scale)
@@ -170,7 +174,11 @@ class GrblSimulator(GcodeMixin, MotionMixin):
     # ---- lifetime -------------------------------------------------------------------------------
     def _power_up(self) -> None:
         self._pos = [0.0, 0.0, 0.0]  # what the firmware believes (machine mm)
-        self.state = "Alarm" if self.settings[22] else "Idle"
+        self._g92 = [0.0, 0.0, 0.0]  # G92 coordinate offset (gc_init clears it at power-up and reset)
+        # main.c, before the main loop (so at power-up only): with HOMING_INIT_LOCK and $22=1 Grbl
+        # starts locked. `$X`, a run-time $22=1, or a build without the option leave it Idle with an
+        # unreferenced position: Grbl keeps no "homed" flag.
+        self.state = "Alarm" if self.settings[22] and self.homing_init_lock else "Idle"
         self.substate: int | None = None
         self._critical = False
         self._critical_msg_at: float | None = None  # when "[MSG:Reset to continue]" is due
@@ -451,6 +459,7 @@ class GrblSimulator(GcodeMixin, MotionMixin):
             self.state = "Idle"
         self.substate = None
         self._distance_relative, self._motion_mode, self._feed = False, "G0", None
+        self._g92 = [0.0, 0.0, 0.0]  # gc_init() runs at every reset
         self._reports = 0
         delay = BANNER_DELAY_S.get(aborted or 0, 0.0) * self.event_scale
         if delay > 0:
@@ -488,7 +497,8 @@ class GrblSimulator(GcodeMixin, MotionMixin):
     def _status_line(self) -> str:
         state = self.state if self.substate is None else f"{self.state}:{self.substate}"
         mask = int(self.settings[10])
-        pos = ",".join(format_number(p) for p in self._pos)
+        shown = self._pos if mask & 1 else [p - o for p, o in zip(self._pos, self._g92, strict=True)]
+        pos = ",".join(format_number(p) for p in shown)
         fields = [state, f"MPos:{pos}" if mask & 1 else f"WPos:{pos}"]
         if mask & 2:
             fields.append(f"Bf:{PLANNER_BLOCKS - len(self._planner)},{RX_BUFFER_SIZE - 1 - len(self._rx)}")
@@ -497,7 +507,7 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         if pins:
             fields.append(f"Pn:{pins}")
         if self._reports % 10 == 0:
-            fields.append("WCO:0.000,0.000,0.000")
+            fields.append("WCO:" + ",".join(format_number(o) for o in self._g92))
         elif self._reports % 10 == 1:
             fields.append("Ov:100,100,100")
         self._reports += 1

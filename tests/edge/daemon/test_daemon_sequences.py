@@ -32,10 +32,10 @@ def settled(sim: GrblSimulator) -> bool:
 class Daemon:
     """A Service + ApiServer on `sim`; `restart()` is a new `run` on the same board."""
 
-    def __init__(self, sim: GrblSimulator):
+    def __init__(self, sim: GrblSimulator, **config):
         self.sim = sim
-        self.config = EdgeConfig(port=sim.path, listen="127.0.0.1:0", settle_ms=0, deadline_s=10,
-                                 move_timeout_s=5, park=True)
+        self.config = EdgeConfig(**{**dict(port=sim.path, listen="127.0.0.1:0", settle_ms=0, deadline_s=10,
+                                           move_timeout_s=5, park=True), **config})
         self.restart()
 
     def restart(self) -> None:
