@@ -1,4 +1,5 @@
-"""The systemd notify protocol: READY=1, STATUS=, WATCHDOG=1 and STOPPING=1 as datagrams.
+"""The systemd notify protocol: READY=1, STATUS=, WATCHDOG=1, STOPPING=1 and EXTEND_TIMEOUT_USEC=
+as datagrams.
 
 systemd (with `Type=notify`) passes the path of a Unix datagram socket in `$NOTIFY_SOCKET`; a name
 starting with `@` is in the abstract namespace (the `@` stands for a leading NUL byte). Each message
@@ -84,6 +85,15 @@ class Notifier:
 
     def stopping(self, status: str | None = None) -> bool:
         fields: dict[str, str | int] = {"STOPPING": 1}
+        if status:
+            fields["STATUS"] = status
+        return self.notify(**fields)
+
+    def extend_timeout(self, seconds: float, status: str | None = None) -> bool:
+        """Ask systemd for `seconds` more, from now, on the start-up or stop timeout in force
+        (EXTEND_TIMEOUT_USEC, systemd >= 236): sent before motion whose derived deadline may outlast
+        TimeoutStartSec/TimeoutStopSec (a start-up homing, the park on SIGTERM)."""
+        fields: dict[str, str | int] = {"EXTEND_TIMEOUT_USEC": max(1, round(seconds * 1e6))}
         if status:
             fields["STATUS"] = status
         return self.notify(**fields)

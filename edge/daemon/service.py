@@ -157,7 +157,10 @@ class Service(RequestHandlers):
             self.notifier.status("homing")
             log_event("homing", reason="start-up", homed=dict(mount.homed))
             t0 = time.monotonic()
-            pose = mount.home(timeout=self._floored(mount.homing_deadline()))
+            deadline = self._floored(mount.homing_deadline())
+            # the homing and the move to home_pose may outlast TimeoutStartSec: ask systemd for them
+            self.notifier.extend_timeout(float(deadline) + EXTEND_SLACK_S, "homing")
+            pose = mount.home(timeout=deadline)
             log_event("homed", ms=(time.monotonic() - t0) * 1000, pose=pose_text(pose))
             self._to_home_pose(mount)
         if warm:
@@ -184,6 +187,7 @@ class Service(RequestHandlers):
         self._drain(ShuttingDown("the daemon is shutting down", fix="retry when it is back"))
         worker_busy = False
         if self._worker is not None:
+            self.notifier.extend_timeout(self._current_budget_s() + EXTEND_SLACK_S, "stopping")
             with contextlib.suppress(queue.Full):  # it polls _closing anyway; the sentinel only wakes it
                 self._queue.put_nowait(None)
             self._worker.join(timeout=self._current_budget_s() + 5)
@@ -205,6 +209,9 @@ class Service(RequestHandlers):
         """After homing the mount sits at its switches, often outside the soft limits: go to
         home_pose (clamped into the limits), the known pose every look can start from."""
         pan, tilt, zoom = self.config.home_pose
+        _target, need = mount.planned_move(pan, tilt, zoom, relative=False, clamp=True)
+        # at start-up and on SIGTERM systemd times this move: ask for what the firmware says it takes
+        self.notifier.extend_timeout(float(self._floored(need)) + EXTEND_SLACK_S)
         result = mount.move_to(pan, tilt, zoom, clamp=True, wait=False)
         timeout = self._floored(result.deadline)
         with self.vouching(timeout):  # a slow pan back from the switches is progress
@@ -485,6 +492,10 @@ class Service(RequestHandlers):
         """How long the worker may stay in one request: deadline_s, or the current one's if longer."""
         job, budget = self._current, self.config.deadline_s + (self.config.move_timeout_s or 0.0)
         return budget if job is None else max(budget, job.deadline - job.enqueued)
+
+
+# Added to every EXTEND_TIMEOUT_USEC: closing the mount and the process after the motion.
+EXTEND_SLACK_S = 10.0
 
 
 def _quietly(fn: Callable[[], Any]) -> None:

@@ -47,3 +47,34 @@ def test_an_explicit_deadline_too_short_is_refused_before_anything_moves(slow_da
     # one long enough runs
     status, answer = slow_daemon.post("/v1/move", {"pan_deg": 100, "deadline_s": 15})
     assert status == 200 and answer["pose"]["pan_deg"] == pytest.approx(100, abs=0.01)
+
+
+def test_the_park_on_shutdown_asks_systemd_for_its_derived_time(tmp_path):
+    """SIGTERM far from home_pose: the park may outlast TimeoutStopSec, so the daemon sends
+    EXTEND_TIMEOUT_USEC covering the park's derived deadline before it moves (issue: a 104 s park
+    was SIGKILLed at 60 s)."""
+    from test_daemon_e2e import Notifications
+
+    from edge.daemon.sdnotify import Notifier
+
+    notes = Notifications(tmp_path / "notify.sock")
+    try:
+        with GrblSimulator(fast=True, settings=SLOW) as sim:
+            d = Daemon(sim, deadline_s=2.0, move_timeout_s=None)
+            try:
+                status, _ = d.post("/v1/move", {"pan_deg": 100, "tilt_deg": 0})
+                assert status == 200
+                need_s = float(d.svc._floored(d.svc._mount.move_deadline(
+                    d.svc._mount.limits.clamp(d.svc._mount.home_pose), d.svc._mount.position())))
+                d.svc.notifier = Notifier(socket_path=notes.path)
+                d.server.stop()
+                d.svc.shutdown()
+            finally:
+                d.svc.shutdown()
+            assert sim.firmware_pose()[0] == pytest.approx(0, abs=0.01)  # parked
+        extends = [int(m["EXTEND_TIMEOUT_USEC"]) for m in notes.messages if "EXTEND_TIMEOUT_USEC" in m]
+        assert extends and max(extends) >= need_s * 1e6 > 4e6, (extends, need_s)
+        order = [k for m in notes.messages for k in m if k in ("STOPPING", "EXTEND_TIMEOUT_USEC")]
+        assert order[0] == "STOPPING" and "EXTEND_TIMEOUT_USEC" in order[1:]
+    finally:
+        notes.close()
