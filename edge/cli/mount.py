@@ -58,10 +58,29 @@ def load_soft_limits(path: str | None) -> Any:
         raise click.ClickException(f"{path}: {exc}") from None
 
 
+def port_bridge_problem(port: str | None, bridge: str | None) -> str | None:
+    """What is wrong with a port/bridge pair that the opener would only call an unknown protocol: a
+    `tcp://` address is a Modbus TCP gateway, which needs `--bridge modbus`. None when they fit."""
+    if port and port.lower().startswith("tcp://") and (bridge or "grbl") != "modbus":
+        return (f"--port {port} is a Modbus TCP address, but the bridge is {bridge or 'grbl'}; add "
+                f"--bridge modbus (bridge = \"modbus\" in edge.toml), or give a serial port for Grbl")
+    return None
+
+
+def limit_message(exc: Any) -> str:
+    """A LimitError in the command line's words (the firmware bridge's names the Python argument too)."""
+    lo, hi = exc.allowed
+    return (f"{exc.axis} target {exc.requested:g} is outside the soft limits [{lo:g}, {hi:g}]: request a "
+            f"target inside the range, or pass --clamp")
+
+
 def open_cli_mount(port: str, bridge: str, baud: int | None, limits_file: str | None) -> Any:
     """open_mount for a CLI command; MountError becomes a one-line ClickException."""
     from firmware_bridge import MountError, open_mount
 
+    problem = port_bridge_problem(port, bridge)
+    if problem:
+        raise click.UsageError(problem)
     opts: dict[str, Any] = {}
     if baud is not None:
         opts["baudrate"] = baud
@@ -74,12 +93,14 @@ def open_cli_mount(port: str, bridge: str, baud: int | None, limits_file: str | 
 def _run(
     port: str, bridge: str, baud: int | None, limits_file: str | None, action: Callable[[Any], None]
 ) -> None:
-    from firmware_bridge import MountError
+    from firmware_bridge import LimitError, MountError
 
     mount = open_cli_mount(port, bridge, baud, limits_file)
     try:
         with mount:
             action(mount)
+    except LimitError as exc:
+        raise click.ClickException(limit_message(exc)) from None
     except MountError as exc:
         raise click.ClickException(str(exc)) from None
 

@@ -87,6 +87,7 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
     """Start-up: verify the bundle, read the calibration, open the mount and the camera, home if
     needed, warm the model, start the worker and the API. Raises click.ClickException on failure."""
     from edge.camera.open import open_camera
+    from edge.cli.mount import port_bridge_problem
     from edge.daemon.api import ApiServer
     from edge.daemon.errors import ServiceError
     from edge.daemon.logs import log_event
@@ -100,6 +101,8 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
     if not config.port:
         raise click.ClickException("no mount port: pass --port /dev/ttyUSB0 (or sim://) or set port in "
                                    "/etc/eyevla/edge.toml")
+    if port_bridge_problem(config.port, config.bridge):
+        raise click.ClickException(str(port_bridge_problem(config.port, config.bridge)))
     if runtime is None:
         if not config.bundle:
             raise click.ClickException("no model bundle: pass --bundle DIR or set bundle in edge.toml "

@@ -7,7 +7,7 @@
     POST /v1/move        {pan_deg, tilt_deg, zoom_units, relative=false, clamp=false}
     POST /v1/stop        stop now; aborts the current request
     GET  /healthz        200 while the service loop runs (no token needed)
-    GET  /metrics        Prometheus text
+    GET  /metrics        Prometheus text (no token needed)
 
 It listens on 127.0.0.1:8765 by default or on a Unix socket (`unix:/run/eyevla/api.sock`); the config
 must say `allow_remote = true` to listen beyond localhost. Bodies are capped (`max_body_bytes`), so is
@@ -37,6 +37,14 @@ from edge.daemon.looks import check_max_looks
 
 AXES = ("pan", "tilt", "zoom")
 MOVE_KEYS = {"pan_deg", "tilt_deg", "zoom_units"}
+# Paths answered without the bearer token: the health probe and the Prometheus scrape (a scraper
+# rarely carries the API token; both only read counters and state, neither moves anything).
+OPEN_PATHS = frozenset({"/healthz", "/metrics"})
+# The body a fix shows for each path that takes one (a bad JSON body is answered with its own path's).
+BODY_EXAMPLES = {"/v1/look": '{"instruction": "What is the brand of the pen?"}',
+                 "/v1/move": '{"pan_deg": 10, "tilt_deg": 0, "zoom_units": 0, "clamp": true}',
+                 "/v1/home": '{"axes": ["pan", "tilt"]}, or no body at all',
+                 "/v1/stop": "{}, or no body at all"}
 FAULTS = ("alarm", "disconnect")
 _DRAIN_LIMIT_BYTES = 4 * 1024 * 1024  # read and drop an oversized body up to this, so the client sees 413
 
@@ -253,7 +261,7 @@ class _Handler(BaseHTTPRequestHandler):
     def do_PATCH(self) -> None:
         self._dispatch("PATCH")
 
-    def _read_body(self, limit: int) -> dict[str, Any] | None:
+    def _read_body(self, limit: int, path: str = "/v1/look") -> dict[str, Any] | None:
         if self.headers.get("Transfer-Encoding"):
             self.close_connection = True
             raise ApiError("chunked bodies are not accepted", code="length_required", http_status=411,
@@ -289,10 +297,10 @@ class _Handler(BaseHTTPRequestHandler):
             body = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ApiError(f"body is not valid JSON: {exc}", code="bad_json", http_status=400,
-                           fix='send a JSON object, e.g. {"instruction": "..."}') from None
+                           fix=_json_fix(path)) from None
         if not isinstance(body, dict):
             raise ApiError(f"body must be a JSON object, got {type(body).__name__}", code="bad_json",
-                           http_status=400, fix='send a JSON object, e.g. {"instruction": "..."}')
+                           http_status=400, fix=_json_fix(path))
         return body
 
     def _drain(self, length: int) -> None:
@@ -319,13 +327,13 @@ class _Handler(BaseHTTPRequestHandler):
         path = split.path
         status = 500
         try:
-            if path != "/healthz" and not self._authorised():
+            if path not in OPEN_PATHS and not self._authorised():
                 # Read (and drop) the body so the connection stays in a sane state.
                 length = self.headers.get("Content-Length") or "0"
                 self._drain(int(length) if length.isdigit() else 0)
                 raise ApiError("missing or wrong bearer token", code="unauthorized", http_status=401,
                                fix="send 'Authorization: Bearer <token>' with the token from edge.toml")
-            body = self._read_body(api.config.max_body_bytes)
+            body = self._read_body(api.config.max_body_bytes, path)
             status, ctype, data, headers = api.handle(method, path, parse_qs(split.query), body)
         except ServiceError as exc:
             status, ctype, data, headers = _json(exc.http_status, {"fix": _fallback_fix(exc.http_status),
@@ -477,6 +485,11 @@ class _UnixConnection(http.client.HTTPConnection):
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         self.sock.settimeout(self.timeout)
         self.sock.connect(self._path)
+
+
+def _json_fix(path: str) -> str:
+    """The fix for a body that is not a JSON object: an example for this path's own fields."""
+    return f"send a JSON object, e.g. {BODY_EXAMPLES.get(path, '{}')}"
 
 
 class ApiClient:

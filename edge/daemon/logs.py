@@ -40,15 +40,45 @@ def log_event(event: str, level: str = "info", **fields: Any) -> None:
         _logger.log(lvl, format_event(event, level, **fields))
 
 
+class LogfmtFormatter(logging.Formatter):
+    """Every record as one `format_event` line: `log_event`'s lines as they are; a lower layer's event
+    (`extra={"event": NAME, "fields": {...}}`, e.g. `edge.inference.providers.log_fields`) from its
+    fields; any other message (the firmware bridge's notes) as `event=log logger=... message="..."`."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        level = record.levelname.lower()
+        event, fields = getattr(record, "event", None), getattr(record, "fields", None)
+        if isinstance(event, str) and isinstance(fields, dict):
+            return format_event(event, level, **fields)
+        message = record.getMessage()
+        if message.startswith("ts="):
+            return message
+        if record.exc_info:
+            message += " " + self.formatException(record.exc_info).replace("\n", " | ")
+        return format_event("log", level, logger=record.name, message=message)
+
+
+# The loggers the daemon's stderr carries besides its own (their records keep propagating).
+OTHER_LOGGERS = ("firmware_bridge",)
+
+
 def setup_logging(level: str = "info", stream: TextIO | None = None) -> None:
-    """Send the `eyevla` logger's lines, unadorned, to stderr (or `stream`) at `level` and above."""
+    """Send the `eyevla` logger's lines (and the firmware bridge's) to stderr (or `stream`) at `level`
+    and above, every line in the one key=value format of `format_event`."""
     handler = logging.StreamHandler(stream or sys.stderr)
-    handler.setFormatter(logging.Formatter("%(message)s"))
+    handler.setFormatter(LogfmtFormatter())
+    for name in (LOGGER_NAME, *OTHER_LOGGERS):
+        logger = logging.getLogger(name)
+        for old in [h for h in logger.handlers if getattr(h, "_eyevla", False)]:
+            logger.removeHandler(old)
     for old in list(_logger.handlers):
         _logger.removeHandler(old)
+    handler._eyevla = True  # type: ignore[attr-defined]  # ours, to replace on the next call
     _logger.addHandler(handler)
     _logger.setLevel(level.upper())
     _logger.propagate = False
+    for name in OTHER_LOGGERS:
+        logging.getLogger(name).addHandler(handler)
 
 
 # Prometheus text exposition: counters, gauges and histograms, with labels, thread-safe.

@@ -176,7 +176,8 @@ class RequestHandlers:
         timings["total"] = ms_since(t_all)
         out["timings_ms"] = timings
         self.metrics.observe("eyevla_look_seconds", timings["total"] / 1000)
-        log_event("look_done", id=job.id, pan=action.pan_deg, tilt=action.tilt_deg, zoom=action.zoom_units,
+        log_event("look_done", id=job.id, instruction=p["instruction"], source=p["action_source"],
+                  pan=action.pan_deg, tilt=action.tilt_deg, zoom=action.zoom_units,
                   executed=out["executed"], ms=timings["total"], decide_ms=timings["decide"])
         return out
 

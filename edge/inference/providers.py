@@ -76,6 +76,14 @@ SYNTAX = "NAME[:KEY=VALUE;KEY=VALUE][,NAME...], e.g. 'cuda:device_id=0,cpu'"
 _log = logging.getLogger("eyevla.inference")
 
 
+def log_fields(level: int, event: str, **fields: Any) -> None:
+    """Log one event of this layer with its fields kept apart (`extra`), so the daemon's log handler
+    writes it in its one key=value format (`edge.daemon.logs`, which this layer may not import); the
+    record's own message reads `event=NAME key=value ...` for anyone else."""
+    text = " ".join([f"event={event}", *(f"{k}={v}" for k, v in fields.items() if v is not None)])
+    _log.log(level, text, extra={"event": event, "fields": fields})
+
+
 class ProviderError(ValueError):
     """A provider list that cannot be used as asked (bad syntax, not installed, wrong bundle, fallback)."""
 
@@ -191,8 +199,8 @@ def check_target(manifest: Mapping[str, Any], specs: Sequence[ProviderSpec]) -> 
                             f"CPU); pass --providers {wanted} (providers = [\"{wanted}\"] in edge.toml), or "
                             f"--providers cpu to run it on the CPU on purpose")
     if primary == CPU and CPU not in TARGETS[target]:
-        _log.warning(f"event=target_mismatch target={target} provider=cpu: a {target} bundle on the CPU "
-                     f"on request (correct, slower than a cpu bundle)")
+        log_fields(logging.WARNING, "target_mismatch", target=target, provider="cpu",
+                   note=f"a {target} bundle on the CPU on request (correct, slower than a cpu bundle)")
         return target
     judged = {n for names in TARGETS.values() for n in names}  # others (DML, CoreML): placement decides
     if primary in judged and primary not in TARGETS[target]:
@@ -315,8 +323,8 @@ def open_session(path: str | Path, specs: Sequence[ProviderSpec], make_options, 
                             f"under {', '.join(names)} (placement: {placement.text()}); use a bundle built "
                             f"for this provider, or add ',cpu' to the providers to accept the fallback")
     level = logging.WARNING if heavy else logging.INFO
-    _log.log(level, f"event=cpu_fallback graph={graph} placement={placement.text()!r} "
-                    f"cpu_heavy_nodes={sum(heavy.values())}")
+    log_fields(level, "cpu_fallback", graph=graph, placement=placement.text(),
+               cpu_heavy_nodes=sum(heavy.values()))
     return _session(ort, path, make_options(), entries, strict=False), placement
 
 

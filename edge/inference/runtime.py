@@ -41,9 +41,11 @@ from edge.inference.generate import (
 from edge.inference.grammar import ActionLimits, OutputGrammar, corner_separator_tokens
 from edge.inference.preprocess import PreparedImage, build_prompt_ids, prepare_image, rope_position_ids
 from edge.inference.providers import (
+    ALIASES_BY_NAME,
     ProviderError,
     check_available,
     check_target,
+    log_fields,
     open_session,
     parse_providers,
     with_tensorrt_options,
@@ -51,7 +53,6 @@ from edge.inference.providers import (
 from edge.inference.tokenizer import BundleTokenizer
 
 ACTION_SOURCES = ("model", "geometry", "check")
-_log = logging.getLogger("eyevla.inference")
 MAX_NEW_TOKENS = 128  # the grammar's longest output is ~60 tokens
 
 
@@ -288,11 +289,11 @@ class Runtime:
             placement[key] = placed.nodes
         rt = cls(bundle, sessions, forced_runs=forced_runs)
         rt._placement = placement
-        _log.info(f"event=providers {' '.join(f'{k}={v!r}' for k, v in rt.providers_in_use.items())}")
+        log_fields(logging.INFO, "providers", **provider_fields(rt.providers_in_use))
         level, advice = weight_format_advice(bundle.manifest, cpu.detect())
         rt.format_advice = (level, advice)
         if level != "ok":
-            _log.warning(f"event=weight_format {advice}")
+            log_fields(logging.WARNING, "weight_format", advice=advice)
         return rt
 
     # ------------------------------------------------------------------ pieces
@@ -431,6 +432,20 @@ class Runtime:
             camera = camera.scaled_to(*frame_size)
         raw = bbox_to_action(bbox_frame, camera, pose)
         return raw, fit_action(raw, self.vocabulary, limits)
+
+
+def provider_fields(in_use: Mapping[str, Mapping[str, Any]]) -> dict[str, str]:
+    """`providers_in_use` as flat log fields: `vision=cpu decoder=cuda,cpu decoder_kv_cache=cuda ...`
+    (short provider names, most preferred first; node counts where they were counted)."""
+    out: dict[str, str] = {}
+    for graph, used in in_use.items():
+        out[graph] = ",".join(ALIASES_BY_NAME.get(p, p) for p in used.get("providers", ()))
+        nodes = used.get("nodes") or {}
+        if nodes:
+            out[f"{graph}_nodes"] = ",".join(f"{ALIASES_BY_NAME.get(k, k)}:{v}" for k, v in nodes.items())
+        if used.get("kv_cache"):
+            out[f"{graph}_kv_cache"] = str(used["kv_cache"])
+    return out
 
 
 def clamped_axes(wanted: Action, fitted: Action, vocabulary) -> tuple[str, ...]:

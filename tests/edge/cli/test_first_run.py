@@ -156,3 +156,34 @@ def test_a_clamped_geometry_action_is_said_in_check_mode(reference_runtime):
     text = describe_look(answer)
     assert "CLAMPED: the geometry wanted" in text and cut.geometry_clamped[0] in text.split("CLAMPED")[1]
     camera.close()
+
+
+# ---------------------------------------------------------------------------------------------- config
+def test_the_shipped_edge_toml_keeps_the_threads_default_the_help_states(tmp_path):
+    from pathlib import Path
+
+    from edge.daemon.config import EdgeConfig, load_config
+
+    shipped = load_config(Path(__file__).resolve().parents[3] / "systemd" / "edge.toml",
+                          default_path=tmp_path / "none.toml")
+    assert shipped.threads == EdgeConfig().threads == 1
+    threads = next(p for p in main.commands["run"].params if p.name == "threads")
+    assert "[default: 1]" in threads.help
+
+
+# ---------------------------------------------------------------------------------------------- mount
+def test_a_tcp_port_without_the_modbus_bridge_says_to_add_it():
+    got = CliRunner().invoke(main, ["status", "--port", "tcp://127.0.0.1:1502"])
+    assert got.exit_code == 2, got.output
+    assert "add --bridge modbus" in got.output and "not known" not in got.output
+
+
+def test_a_move_outside_the_limits_names_the_cli_flag(tmp_path):
+    limits = tmp_path / "limits.json"
+    limits.write_text(json.dumps({"pan": {"min": -10, "max": 10}, "tilt": {"min": -5, "max": 5},
+                                  "zoom": {"min": 0, "max": 100}}))
+    got = CliRunner().invoke(main, ["move", "--port", "sim://?fast=1", "--home", "--pan", "40",
+                                    "--limits", str(limits)])
+    assert got.exit_code == 1, got.output
+    assert "outside the soft limits" in got.output and "pass --clamp" in got.output
+    assert "clamp=True" not in got.output
