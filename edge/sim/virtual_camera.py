@@ -235,15 +235,13 @@ class VirtualPTZCamera(FrameSource):
     # ------------------------------------------------------------------ frames
     def render(self, pose: Any = None) -> np.ndarray:
         """The BGR frame at `pose` (default: the current pose), noise and blur applied. Outside the
-        scene image is black."""
+        scene image, and wherever the view looks away from the scene's plane, is black."""
         pose = self._pose_or_current(pose)
         size = (self.camera_model.width_px, self.camera_model.height_px)
         if self.k1:
             img = self._render_distorted(pose)
         else:
-            img = cv2.warpPerspective(self.scene.image, opencv_homography(self.homography(pose)), size,
-                                      flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                      borderValue=(0, 0, 0))
+            img = self._warp(opencv_homography(self.homography(pose)), size)
         if self.blur > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.blur)
         if self.noise > 0:
@@ -252,14 +250,29 @@ class VirtualPTZCamera(FrameSource):
             img = np.clip(img.astype(np.float32) + grain, 0, 255).astype(np.uint8)
         return img
 
+    def _warp(self, h_cv: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+        """The scene image seen through `h_cv` (scene -> frame, OpenCV pixels) into a `size` frame. The
+        scene is a plane in front of the scene camera: a frame pixel whose ray meets that plane behind
+        the camera (a pan past 90°) shows background, not the mirrored scene a homography would give."""
+        img = cv2.warpPerspective(self.scene.image, h_cv, size, flags=cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+        # The third row of the inverse gives each frame pixel's ray depth in the scene camera (its
+        # sign, as view_homography keeps the intrinsics' [0, 0, 1] rows); it is linear in (u, v).
+        a, b, c = np.linalg.inv(h_cv)[2]
+        w, hgt = size
+        corners = [a * u + b * v + c for u in (0, w - 1) for v in (0, hgt - 1)]
+        if min(corners) > 1e-9:
+            return img  # the whole frame looks at the scene's side of the plane
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(hgt, dtype=np.float64))
+        img[(a * u + b * v + c) <= 1e-9] = 0
+        return img
+
     def _render_distorted(self, pose: Pose) -> np.ndarray:
         """The ideal view rendered with a border, then resampled through the radial distortion."""
         map_x, map_y, pad = self._distortion_map(pose[2])
         w, h = self.camera_model.width_px, self.camera_model.height_px
         shift = np.array([[1.0, 0.0, pad], [0.0, 1.0, pad], [0.0, 0.0, 1.0]])
-        ideal = cv2.warpPerspective(self.scene.image, shift @ opencv_homography(self.homography(pose)),
-                                    (w + 2 * pad, h + 2 * pad), flags=cv2.INTER_LINEAR,
-                                    borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+        ideal = self._warp(shift @ opencv_homography(self.homography(pose)), (w + 2 * pad, h + 2 * pad))
         return cv2.remap(ideal, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
     def _distortion_map(self, zoom: float) -> tuple[np.ndarray, np.ndarray, int]:
