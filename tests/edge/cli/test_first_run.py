@@ -187,3 +187,36 @@ def test_a_move_outside_the_limits_names_the_cli_flag(tmp_path):
     assert got.exit_code == 1, got.output
     assert "outside the soft limits" in got.output and "pass --clamp" in got.output
     assert "clamp=True" not in got.output
+
+
+# ---------------------------------------------------------------------------------------------- docs
+def _docs():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[3]
+    others = {"reference-model.md", "bundle.md"}  # their owners keep them
+    docs = [p for p in sorted((root / "docs").glob("*.md")) if p.name not in others]
+    return root, [root / "README.md", *docs]
+
+
+def test_the_docs_speak_of_the_project_not_of_its_issues():
+    import re
+
+    _, docs = _docs()
+    for path in docs:
+        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            assert not re.search(r"\bissue \d+", line, re.IGNORECASE), f"{path.name}:{n}: {line}"
+
+
+def test_the_architecture_map_links_only_to_files_in_this_repository():
+    import re
+
+    root, _ = _docs()
+    text = (root / "docs" / "architecture.md").read_text(encoding="utf-8")
+    assert "shared/design" not in text and "../" not in text
+    for target in re.findall(r"\]\(([^)#]+)\)", text):
+        assert (root / "docs" / target).resolve().is_file(), target
+    for named in re.findall(r"`([\w./-]+/[\w.-]+\.(?:md|py|toml|json))`", text):  # tables name paths
+        bases = ("", "edge", "firmware_bridge", "export", "docs")  # relative to their package's table
+        assert any((root / base / named).exists() for base in bases), named
+    assert "demo builds its bundle" not in text
