@@ -22,20 +22,15 @@ from hypothesis import settings
 settings.register_profile("ci", derandomize=True, print_blob=True)
 settings.load_profile("ci" if os.environ.get("CI") else "default")
 
-TINY_IMAGE_SIZE = (224, 168)
+TINY_IMAGE_SIZE = (224, 168)  # width, height in pixels of the fixture bundles' model input
 
 
-@pytest.fixture(scope="session", autouse=True)
-def _state_directory(tmp_path_factory):
-    """The GRBL bridge's homing records (and anything else kept in $STATE_DIRECTORY) go to a temporary
-    directory, never to the user's ~/.local/share; subprocesses inherit it."""
-    old = os.environ.get("STATE_DIRECTORY")
-    os.environ["STATE_DIRECTORY"] = str(tmp_path_factory.mktemp("state"))
-    yield
-    if old is None:
-        os.environ.pop("STATE_DIRECTORY", None)
-    else:
-        os.environ["STATE_DIRECTORY"] = old  # width, height in pixels of the fixture bundles' model input
+@pytest.fixture(autouse=True)
+def _state_directory(tmp_path_factory, monkeypatch):
+    """The GRBL bridge's homing record and motion journal (and anything else kept in $STATE_DIRECTORY)
+    go to a directory of each test's own, never to the user's ~/.local/share; subprocesses inherit it.
+    (Ptys are reused between tests: a shared record could speak for another test's board.)"""
+    monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path_factory.mktemp("state")))
 
 
 @pytest.fixture(scope="session")

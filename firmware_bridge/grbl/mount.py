@@ -207,6 +207,7 @@ class GrblMount(SwitchProbe, SwitchRelease, HomingProof, GrblSession, GrblTiming
             self._identify()
             self.settings = self.read_settings()
             self._configure(self.settings)
+            self._restore_pending_settings()  # $20/$21 a process that died while backing off left off
             self._read_status()
             self._expect_reset = False
             # an in-process sim:// simulator always greets its first client: no restart to warn about

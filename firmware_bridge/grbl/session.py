@@ -382,7 +382,9 @@ class GrblSession:
         if self._needs_recovery:
             self._recover()
         code = self._alarm_code or 0
-        where = self._pose_text()
+        # a homing cycle zeroes Grbl's counter at each phase: what it reports then is no position
+        where = ("position unknown (a homing cycle resets Grbl's count)" if code in HOMING_ALARMS
+                 else self._pose_text())
         cls = HomingError if code in HOMING_ALARMS else FirmwareAlarm
         return cls(
             f"ALARM:{code} ({describe_alarm(code)}) on {self.port} {during}: motion stopped, Grbl reset, "

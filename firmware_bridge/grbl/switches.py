@@ -7,6 +7,12 @@ one and finds the pin still active. The one recovery that works on the real firm
 the only place this bridge sends it), turn soft and hard limits off (`$20=0`, `$21=0`: a hard limit
 also fires when a switch *releases*), jog a short way off the switch, restore both settings (in a
 `finally`, so also when the jog fails), then `$H` again. Every settings change is logged.
+
+Before any `$H` the limit pins are read: a `$H` with the far switch pressed pulls the axis another `$27`
+into it, so it is never sent while a pin is pressed at an end this bridge cannot name. The end comes from
+the motion that tripped the switch, kept in the motion journal (`motion_journal`) so that another
+process (a second command, a restarted daemon) knows it too; after `MAX_REFUSALS` failed attempts in a
+row with a switch pressed, homing refuses at once, sending nothing, until the axis is freed.
 """
 
 from __future__ import annotations
@@ -17,6 +23,8 @@ import time
 from collections.abc import Iterator
 
 from firmware_bridge.errors import HomingError, MountError
+from firmware_bridge.grbl.homing_proof import default_state_dir
+from firmware_bridge.grbl.motion_journal import MAX_REFUSALS, MotionJournal
 from firmware_bridge.grbl.protocol import format_number, format_setting
 from firmware_bridge.mount import AXES
 
@@ -33,14 +41,24 @@ class SwitchRelease:
     _homed_once = False  # the firmware's position count is from a homing cycle we saw
 
     # ---- bookkeeping ------------------------------------------------------------------------------
+    @property
+    def _journal(self) -> MotionJournal:
+        journal = getattr(self, "_journal_obj", None)
+        if journal is None:
+            journal = self._journal_obj = MotionJournal(self.state_dir or default_state_dir(), self.port)
+        return journal
+
     def _note_motion(self, machine_targets: dict[str, float]) -> None:
-        """Remember the direction of each axis of a move or jog about to be sent (machine units)."""
+        """Remember (and journal, before it is sent) the direction of each axis of a move or jog."""
         here = self._status.machine_position(self._wco) if self._status is not None else None
-        dirs = {}
+        dirs, moves = {}, {}
         for axis, target in machine_targets.items():
             if here is not None and target != here[AXES.index(axis)]:
-                dirs[axis] = 1 if target > here[AXES.index(axis)] else -1
+                start = here[AXES.index(axis)]
+                dirs[axis] = 1 if target > start else -1
+                moves[axis] = (dirs[axis], start, target)
         self._motion_dirs = dirs
+        self._journal.note_motion(moves)
 
     def _note_switch_trip(self, pins: str) -> None:
         """After ALARM:1: an axis whose limit pin is still active rests on the switch it was moving
@@ -51,85 +69,142 @@ class SwitchRelease:
                 ends[axis] = direction
         self._switch_end = ends
         self._motion_dirs = {}
+        here = self._status.machine_position(self._wco) if self._status is not None else None
+        if here is not None:
+            self._journal.note_switch_ends({a: (e, here[AXES.index(a)]) for a, e in ends.items()})
+
+    def _note_failed_cycle(self, axes: list[str]) -> None:
+        """A homing cycle that failed (ALARM:6/9, …) moved its axes only towards their homing switches
+        (and off them): a pin pressed now is an axis resting on its homing switch."""
+        with contextlib.suppress(MountError):
+            report = self._read_status()
+            here = report.machine_position(self._wco)
+            ends = {a: self._homing_end(a) for a in axes if self.axes[a].letter in report.pins}
+            if ends:
+                self._switch_end = {**getattr(self, "_switch_end", {}), **ends}
+                if here is not None:
+                    self._journal.note_switch_ends({a: (e, here[AXES.index(a)]) for a, e in ends.items()})
 
     # ---- homing ------------------------------------------------------------------------------------
     def _home_line(self, line: str, axes: list[str], timeout: float) -> None:
-        """Send `$H…` and wait for it; on ALARM:8 with an axis on a switch, back off it and retry."""
+        """Send `$H…` and wait for it; an axis resting on its far switch is backed off first (and
+        once more on an ALARM:8 the status had not shown)."""
+        self._restore_pending_settings()
+        report = self._read_status()
+        pressed = [a for a in axes if self.axes[a].letter in report.pins]
+        if pressed:
+            self._free_switches(pressed, report, None)
         try:
             self._command(line, timeout=timeout)
         except HomingError as exc:
             if exc.code != 8:
+                self._note_failed_cycle(axes)
                 raise
-            self._release_switches(axes, exc)
+            report = self._read_status()
+            pressed = [a for a in axes if self.axes[a].letter in report.pins]
+            if not pressed:
+                raise HomingError(
+                    f"{exc}; no limit pin is active now, so the pull-off ($27={self.settings.get(27, 0):g}) "
+                    f"did not clear the homing switch: raise $27, or check the switch wiring",
+                    code=8,
+                    port=self.port,
+                ) from exc
+            self._free_switches(pressed, report, exc)
             log.info("%s: homing again after backing off the limit switch", self.port)
             self._command(line, timeout=timeout)
         self._homed_once = True
         self._switch_end = {}
+        self._journal.homed()
 
-    def _release_switches(self, axes: list[str], failure: HomingError) -> None:
-        report = self._read_status()
-        on_switch = [a for a in axes if self.axes[a].letter in report.pins]
-        if not on_switch:
+    def _free_switches(self, pressed: list[str], report, failure: HomingError | None) -> None:
+        """Back the axes resting on their far switch off it ($X, limits off, a short jog, limits
+        restored); an axis on its homing switch needs nothing (the cycle's pull-off leaves it)."""
+        where = f"{failure}; " if failure is not None else f"homing on {self.port}: "
+        pins = report.pins or "-"
+        refused = self._journal.refusals()
+        if refused >= MAX_REFUSALS:
             raise HomingError(
-                f"{failure}; no limit pin is active now, so the pull-off ($27={self.settings.get(27, 0):g}) "
-                f"did not clear the homing switch: raise $27, or check the switch wiring",
+                f"{where}{', '.join(pressed)} is on a limit switch (Pn:{pins}) and the last {refused} "
+                f"attempts could not free it; nothing was sent this time, so no retry pushes it further: "
+                f"free it by hand, then home again",
                 code=8,
                 port=self.port,
             ) from failure
-        ends = {axis: self._switch_end_of(axis, report, failure) for axis in on_switch}
-        # an axis on its homing switch needs nothing: the cycle's pull-off leaves that one
+        try:
+            ends = {axis: self._switch_end_of(axis, report, where) for axis in pressed}
+        except HomingError:
+            self._journal.note_refusal()
+            raise
         plan = {axis: -end for axis, end in ends.items() if end != self._homing_end(axis)}
         if not plan:
+            if failure is None:
+                return
             raise HomingError(
-                f"{failure}; {', '.join(on_switch)} rests on its homing switch and the pull-off "
+                f"{where}{', '.join(pressed)} rests on its homing switch and the pull-off "
                 f"($27={self.settings.get(27, 0):g}) does not clear it: raise $27",
                 code=8,
                 port=self.port,
             ) from failure
-        log.warning("%s: ALARM:8 with %s on its far limit switch: unlocking ($X) to back off it",
-                    self.port, ", ".join(plan))  # fmt: skip
-        self._command("$X")
+        log.warning("%s: %s on its far limit switch (Pn:%s): unlocking ($X) to back off it before homing",
+                    self.port, ", ".join(plan), pins)  # fmt: skip
+        if report.state == "Alarm" or failure is not None:
+            self._command("$X")
         try:
             with self._limits_off():
                 for axis, direction in plan.items():
                     self._jog_off(axis, direction)
         except BaseException:
-            self._relock()
+            self._homed = dict.fromkeys(AXES, False)  # unlocked, unreferenced: never taken for homed
+            self._journal.note_refusal()
             raise
-
-    def _relock(self) -> None:
-        """After `$X` and a failed back-off, Grbl is unlocked with a position no homing set, and a
-        later client would take Idle for homed: one more `$H` either homes (the switch let go after
-        all) or fails at once with ALARM:8 while the pin is pressed, and the alarm locks it again."""
-        self._homed = dict.fromkeys(AXES, False)
-        with contextlib.suppress(MountError):
-            self._command("$H", timeout=self.reply_timeout_s)
 
     def _homing_end(self, axis: str) -> int:
         """+1 when `axis` homes to machine 0 (Grbl's default), -1 when $23 inverts it."""
         return -1 if int(self.settings.get(23, 0)) & (1 << AXES.index(axis)) else 1
 
-    def _switch_end_of(self, axis: str, report, failure: HomingError) -> int:
+    def _switch_end_of(self, axis: str, report, where: str) -> int:
         """Which end (+1: machine 0, -1: -$13x) the pressed switch of `axis` is at; refuse when
-        unknown. From the motion that tripped it, else from a position counted since a homing."""
+        unknown. From the motion that tripped it (this process's, else the journal's: the trip or the
+        last motion another process sent), else from a position counted since a homing we saw."""
         end = getattr(self, "_switch_end", {}).get(axis)
         machine = report.machine_position(self._wco)
+        if end is None and machine is not None:
+            here = machine[AXES.index(axis)]
+            end = self._journal.switch_end(axis, here) or self._journal.last_direction(axis, here)
         if end is None and self._homed_once and machine is not None:
             end = 1 if machine[AXES.index(axis)] > -self.axes[axis].travel / 2 else -1  # the nearer end
         if end is None:
             raise HomingError(
-                f"{failure}; {axis} rests on a limit switch (Pn:{report.pins}) and this bridge cannot "
-                f"tell which end (Grbl shares one input for both switches, and the firmware's position "
-                f"is not from a homing cycle): move {axis} off its switch by hand, then home again",
+                f"{where}{axis} rests on a limit switch (Pn:{report.pins}) and this bridge cannot "
+                f"tell which end (Grbl shares one input for both switches, and no motion of this bridge "
+                f"led there); nothing was sent: move {axis} off its switch by hand, then home again",
                 code=8,
                 port=self.port,
-            ) from failure
+            )
         return end
+
+    def _restore_pending_settings(self) -> None:
+        """Settings another process changed to back off a switch and died before restoring (the
+        journal's `restore`): put them back, each a warning."""
+        pending = self._journal.pending_settings()
+        for number, old in pending.items():
+            if float(self.settings.get(number, old)) != old:
+                log.warning("%s: restoring $%d=%g, left changed by a process that stopped while backing an "
+                            "axis off its limit switch", self.port, number, old)  # fmt: skip
+                self._command(format_setting(number, old))
+                self.settings[number] = old
+        if pending:
+            self._journal.note_pending_settings({})
 
     @contextlib.contextmanager
     def _limits_off(self) -> Iterator[None]:
-        """$20=0 and $21=0 for the body; each one restored afterwards, also when the body fails."""
+        """$20=0 and $21=0 for the body; each one restored afterwards, also when the body fails (and
+        by the next process, from the journal, when this one dies in between)."""
         changed: dict[int, float] = {}
+        to_change = {n: float(self.settings.get(n, 0.0)) for n, v in LIMIT_SETTINGS.items()
+                     if float(self.settings.get(n, 0.0)) != v}
+        if to_change:
+            self._journal.note_pending_settings(to_change)
         try:
             for number, value in LIMIT_SETTINGS.items():
                 old = float(self.settings.get(number, 0.0))
@@ -152,6 +227,8 @@ class SwitchRelease:
                     continue
                 self.settings[number] = old
                 log.warning("%s: restored $%d=%g", self.port, number, old)
+            if not failed and to_change:
+                self._journal.note_pending_settings({})
             if failed:
                 raise MountError(
                     f"{self.port}: could not restore {', '.join(failed)} after backing off a limit "

@@ -151,14 +151,17 @@ def test_a_switch_at_an_unknown_end_is_refused_without_unlocking():
 
 
 def test_settings_are_restored_when_backing_off_fails():
-    with open_mount(SHORT_PAN, **FAST) as mount:
-        mount.home(timeout=5)
-        with pytest.raises(FirmwareAlarm):
-            mount.move_to(pan=-168, timeout=5)
-        mount.simulator.faults.stalled = {"pan"}  # the motor turns no more: the switch stays pressed
-        with pytest.raises(HomingError, match="still on its limit switch"):
-            mount.home(timeout=10)
-        sim = mount.simulator
-        assert (sim.settings[20], sim.settings[21]) == (1.0, 1.0)
-        assert sim.lines_received[-3:] == ["$21=1", "$20=1", "$H"]
-        assert sim.state == "Alarm"  # locked again: a later client must not take Idle for homed
+    with GrblSimulator(fast=True, switch_travel={"pan": 345}) as sim:
+        with GrblMount.open(sim.path, simulator=sim, **FAST) as mount:
+            mount.home(timeout=5)
+            with pytest.raises(FirmwareAlarm):
+                mount.move_to(pan=-168, timeout=5)
+            sim.faults.stalled = {"pan"}  # the motor turns no more: the switch stays pressed
+            with pytest.raises(HomingError, match="still on its limit switch"):
+                mount.home(timeout=10)
+            assert (sim.settings[20], sim.settings[21]) == (1.0, 1.0)
+            assert sim.lines_received[-2:] == ["$21=1", "$20=1"]  # no re-lock `$H`: it would push pan in
+            assert not any(mount.homed.values())
+        # Idle after the `$X`, but a later client does not take it for homed (no homing marker)
+        with GrblMount.open(sim.path, simulator=sim, **FAST) as later:
+            assert sim.state == "Idle" and not any(later.homed.values())

@@ -75,7 +75,7 @@ def test_a_plain_reconnect_keeps_the_homing_without_a_second_cycle(tmp_path):
             mount.home(timeout=5)
             mount.move_to(5, 5, 100, timeout=5)
         record = json.loads((tmp_path / RECORD_NAME).read_text())
-        assert list(record.values())[0]["axes"] == ["pan", "tilt", "zoom"]
+        assert next(iter(record.values()))["axes"] == ["pan", "tilt", "zoom"]
         assert len(_homing_lines(sim)) == 1
         with _open(sim, tmp_path) as again:
             assert all(again.homed.values())
