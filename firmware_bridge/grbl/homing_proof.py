@@ -22,17 +22,16 @@ where `state_dir` says.
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import os
 import random
 import re
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 from firmware_bridge.errors import FirmwareError, MountError
+from firmware_bridge.grbl.state_file import default_state_dir, read_json, write_json
 from firmware_bridge.mount import AXES
 
 log = logging.getLogger(__name__)
@@ -40,12 +39,6 @@ log = logging.getLogger(__name__)
 RECORD_NAME = "grbl-homing.json"
 _G92_RE = re.compile(r"\[G92:([-\d.]+),([-\d.]+),([-\d.]+)")
 _MATCH_MM = 0.0015  # `$#` prints 3 decimals
-
-
-def default_state_dir() -> Path:
-    """`$STATE_DIRECTORY` (its first entry) under systemd, else ~/.local/share/eyevla-edge."""
-    state = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
-    return Path(state) if state else Path.home() / ".local" / "share" / "eyevla-edge"
 
 
 def _port_key(port: str) -> str:
@@ -78,22 +71,12 @@ class HomingProof:
         return None
 
     def _load_records(self) -> dict[str, Any]:
-        try:
-            data = json.loads(self._record_path.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            return {}
-        return data if isinstance(data, dict) else {}
+        return read_json(self._record_path)
 
     def _save_records(self, records: dict[str, Any]) -> None:
         path = self._record_path
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=".grbl-homing-", dir=path.parent)
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                json.dump(records, f, indent=1)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
+            write_json(path, records)
         except OSError as exc:  # no proof kept: the next connect homes again (safe, slower)
             log.warning("%s: cannot write the homing record %s (%s): the next start homes again",
                         self.port, path, exc)

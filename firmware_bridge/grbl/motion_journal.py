@@ -22,12 +22,12 @@ names an end for a board it did not see.
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
+
+from firmware_bridge.grbl.state_file import read_json, write_json
 
 log = logging.getLogger(__name__)
 
@@ -46,11 +46,7 @@ class MotionJournal:
         self.key = port
 
     def _all(self) -> dict[str, Any]:
-        try:
-            data = json.loads(self.path.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            return {}
-        return data if isinstance(data, dict) else {}
+        return read_json(self.path)
 
     def entry(self) -> dict[str, Any]:
         """This port's entry: {"dirs": {...}, "switch_end": {...}, "refused": n} (empty parts omitted)."""
@@ -63,13 +59,7 @@ class MotionJournal:
         entry.update(changes)
         data[self.key] = entry
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=".grbl-motion-", dir=self.path.parent)
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                json.dump(data, f, indent=1)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.path)
+            write_json(self.path, data)
         except OSError as exc:  # without it a new process only refuses more often (never guesses)
             log.warning("%s: cannot write the motion journal %s (%s)", self.key, self.path, exc)
 

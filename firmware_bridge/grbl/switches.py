@@ -23,9 +23,9 @@ import time
 from collections.abc import Iterator
 
 from firmware_bridge.errors import HomingError, MountError
-from firmware_bridge.grbl.homing_proof import default_state_dir
 from firmware_bridge.grbl.motion_journal import MAX_REFUSALS, MotionJournal
 from firmware_bridge.grbl.protocol import format_number, format_setting
+from firmware_bridge.grbl.state_file import default_state_dir
 from firmware_bridge.mount import AXES
 
 log = logging.getLogger(__name__)
