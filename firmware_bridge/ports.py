@@ -94,18 +94,49 @@ def _cmdline(pid: int) -> str:
         return "?"
 
 
+DEFAULT_LISTEN = "127.0.0.1:8765"  # the daemon's default (edge.daemon.config)
+
+
+def daemon_listen_address(cmdline: str) -> str:
+    """Where an `eyevla-edge run` process listens, from its command line: `--listen X`, else the
+    `listen` key of its `--config` file (or /etc/eyevla/edge.toml when it gave none), else the default."""
+    words = cmdline.split()
+    for i, word in enumerate(words):
+        if word == "--listen" and i + 1 < len(words):
+            return words[i + 1]
+        if word.startswith("--listen="):
+            return word.split("=", 1)[1]
+    config = next((words[i + 1] for i, w in enumerate(words) if w == "--config" and i + 1 < len(words)),
+                  "/etc/eyevla/edge.toml")
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        import tomli as tomllib  # type: ignore[no-redef]
+    try:
+        with open(config, "rb") as f:
+            listen = tomllib.load(f).get("listen")
+    except (OSError, ValueError):
+        listen = None
+    return str(listen) if listen else DEFAULT_LISTEN
+
+
 def busy_message(path: str) -> str:
-    """Why `path` cannot be opened exclusively, naming the holder and the fix."""
+    """Why `path` cannot be opened exclusively, naming the holders and the fix (for the daemon, the
+    address it really listens on)."""
     holders = port_holders(path)
+    daemon = next(((pid, cmd) for pid, cmd in holders if "eyevla-edge run" in cmd or "edge.cli run" in cmd),
+                  None)
+    if daemon is not None:
+        address = daemon_listen_address(daemon[1])
+        api = f"unix socket {address[5:]}" if address.startswith("unix:") else f"http://{address}"
+        others = [f"pid {pid} ({cmd[:80]})" for pid, cmd in holders if (pid, cmd) != daemon]
+        also = f" (also open in {', '.join(others)})" if others else ""
+        return (f"{path} is held by pid {daemon[0]} (the eyevla-edge daemon){also}: the daemon owns the "
+                f"mount: drive it through its API at {api} (eyevla-edge look --api {address}, POST /v1/move "
+                f"...) or stop it first (sudo systemctl stop eyevla-edge)")
     who = ", ".join(f"pid {pid} ({cmd[:80]})" for pid, cmd in holders) or "another program"
-    daemon = any("eyevla-edge run" in cmd or "edge.cli run" in cmd for _, cmd in holders)
-    fix = (
-        "the eyevla-edge daemon owns the mount: drive it through its API (eyevla-edge look, "
-        "curl -X POST localhost:8765/v1/move ...) or stop it first (sudo systemctl stop eyevla-edge)"
-        if daemon
-        else "close that program first (two programs on one port eat each other's replies)"
-    )
-    return f"{path} is held by {who}: {fix}"
+    return (f"{path} is held by {who}: close that program first (two programs on one port eat each "
+            f"other's replies)")
 
 
 def permission_hint(path: str, user: str | None = None) -> str:

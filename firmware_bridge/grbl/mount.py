@@ -202,6 +202,9 @@ class GrblMount(SwitchProbe, SwitchRelease, HomingProof, GrblSession, GrblTiming
                 self._pump_one(min(deadline, next_probe))
             if self._banner_seen:
                 self._settle(0.05)  # the lock message follows the banner
+            # the banner of a board that booted as the port opened, not the one our own reset of a
+            # stray hold (below) brings
+            booted_on_open = self._banner_seen
             if self._status is not None and self._status.state in ("Hold", "Door"):
                 self._clear_stray_hold("on connect")  # a held Grbl answers no line, `$I` included
             self._identify()
@@ -211,7 +214,7 @@ class GrblMount(SwitchProbe, SwitchRelease, HomingProof, GrblSession, GrblTiming
             self._read_status()
             self._expect_reset = False
             # an in-process sim:// simulator always greets its first client: no restart to warn about
-            booted = self._banner_seen and not reset_sent and self._owned_simulator is None
+            booted = booted_on_open and not reset_sent and self._owned_simulator is None
             self._adopt_firmware_homing(board_restarted=booted)
 
     def _adopt_firmware_homing(self, board_restarted: bool) -> None:

@@ -87,7 +87,8 @@ def test_a_stop_waits_for_a_slow_deceleration_instead_of_resetting_in_motion(hom
     assert settled(homed.simulator)
 
 
-def test_connect_clears_a_hold_another_program_left_and_keeps_the_position():
+def test_connect_clears_a_hold_another_program_left_and_keeps_the_position(caplog):
+    caplog.set_level(logging.WARNING, logger="firmware_bridge")
     with GrblSimulator(fast=True) as sim:
         first = GrblMount.open(sim.path, simulator=sim, **FAST)
         first.home(timeout=5)
@@ -99,9 +100,12 @@ def test_connect_clears_a_hold_another_program_left_and_keeps_the_position():
         first._target = None
         first.close()
         held_at = sim.machine_position()
+        caplog.clear()
         second = GrblMount.open(sim.path, simulator=sim, **FAST)  # `$I` would wait forever in a hold
         try:
             assert second.firmware == "Grbl 1.1h"
+            # the banner after our own reset of the hold is not a board that just booted
+            assert "has just booted" not in caplog.text
             assert sim.state == "Idle" and settled(sim)
             assert sim.machine_position() == held_at  # a reset in a completed hold keeps it
             second._write(b"~")

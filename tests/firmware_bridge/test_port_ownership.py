@@ -52,12 +52,24 @@ def test_a_second_client_is_refused_naming_the_process_that_holds_the_port(sim, 
     assert (holder.pid, port_holders(sim.path)[0][1]) == port_holders(sim.path)[0]
 
 
-@pytest.mark.parametrize("holder", [["eyevla-edge", "run", "--port", "x"]], indirect=True)
+@pytest.mark.parametrize("holder", [["eyevla-edge", "run", "--port", "x", "--listen", "127.0.0.1:9123"]],
+                         indirect=True)
 def test_when_the_daemon_holds_the_port_the_mount_cli_points_at_its_api(sim, holder):
     result = CliRunner().invoke(main, ["status", "--port", sim.path])
     assert result.exit_code != 0
     assert f"held by pid {holder.pid}" in result.output
     assert "daemon owns the mount" in result.output and "/v1/move" in result.output
+    assert "http://127.0.0.1:9123" in result.output and "8765" not in result.output  # its real address
+
+
+def test_the_daemons_address_comes_from_its_command_line_or_its_config(tmp_path):
+    from firmware_bridge.ports import DEFAULT_LISTEN, daemon_listen_address
+
+    config = tmp_path / "edge.toml"
+    config.write_text('listen = "unix:/run/eyevla/api.sock"\n')
+    assert daemon_listen_address("eyevla-edge run --listen 0.0.0.0:9000") == "0.0.0.0:9000"
+    assert daemon_listen_address(f"eyevla-edge run --config {config}") == "unix:/run/eyevla/api.sock"
+    assert daemon_listen_address(f"eyevla-edge run --config {tmp_path / 'missing.toml'}") == DEFAULT_LISTEN
 
 
 def test_a_modbus_rtu_port_held_by_another_process_is_refused_naming_it(tmp_path):
