@@ -56,14 +56,14 @@ def _check_axes_move(ctx: Context) -> None:
     if len(still) == 2:
         raise CalibrationError(
             f"the camera image did not change when the mount moved (picture moved {figures} for "
-            f"{step:g} deg steps): --camera is not the camera on this mount, or the motors are not wired "
-            f"to it"
+            f"{step:g} deg steps): {ctx.timing_hint()}--camera is not the camera on this mount, or the "
+            f"motors are not wired to it"
         )
     if still:
         raise CalibrationError(
             f"the {still[0]} axis does not move the camera (picture moved {figures} for {step:g} deg "
-            f"steps): the firmware counts steps but the picture stays; check that motor's wiring, driver "
-            f"and coupling"
+            f"steps): {ctx.timing_hint()}the firmware counts steps but the picture stays: check that "
+            f"motor's wiring, driver and coupling"
         )
 
 

@@ -243,6 +243,17 @@ def _run_stages(
         methods["check"] = {"method": "re-aim at an off-centre feature with the new model; template match"}
     # Leave the mount where it started, at the widest zoom.
     ctx.move_to(start[0], start[1], mount.limits.zoom.min)
+    say(ctx.settle_report())
+    if ctx.settles:
+        times = sorted(x.seconds for x in ctx.settles)
+        methods["settle"] = {
+            "method": "after each move, frames until two consecutive ones differ by no more than twice the "
+            "noise floor and the picture changed from before the move (or the ceiling)",
+            "median_s": round(times[len(times) // 2], 3), "max_s": round(times[-1], 3),
+            "moves": len(times), "unsettled": sum(not x.settled for x in ctx.settles),
+            "floor_s": ctx.settings.settle_s, "ceiling_s": ctx.settings.settle_max_s,
+            "noise_floor": round(ctx.noise_floor or 0.0, 5),
+        }
     firmware = dict(mres.firmware)
     if bridge:
         firmware["bridge"] = bridge
@@ -276,8 +287,9 @@ def _zoom_measurements(measurements: dict[str, Measurement], methods: dict[str, 
     """The zoom stage's figures, and how far the curve was measured and how it was extended."""
     n = len(curve.samples) - 1
     m_end = curve.table[-1][1]
-    measurements["magnification_max"] = Measurement(m_end, m_end * curve.magnification_rel_sigma, "x", n,
-                                                    m_end * curve.magnification_rel_sigma)
+    # An extrapolated end is as uncertain as the measured end plus the slope's error over the distance.
+    sigma = math.hypot(m_end * curve.magnification_rel_sigma, curve.extension_sigma)
+    measurements["magnification_max"] = Measurement(m_end, sigma, "x", n, sigma)
     if curve.extension:
         m_meas = curve.samples[-1]["fitted"]
         measurements["magnification_at_measured_end"] = Measurement(

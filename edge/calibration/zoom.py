@@ -115,21 +115,26 @@ def _step(ctx: Context, before: np.ndarray, z_next: float, z_prev: float):
     """One zoom step's frame and similarity; (reason, None) on a weak match, to be halved."""
     s = ctx.settings
     after = ctx.frame()
+    first = z_prev <= ctx.mount.limits.zoom.min + 1e-6  # no step measured yet
     if image_difference(before, after) < s.min_change:
+        if not first:  # the curve cannot be followed further: end it here (it is extrapolated on)
+            return (f"the picture stopped changing past zoom {z_prev:g} units (if the lens ends there, "
+                    f"pass --zoom-max {z_prev:g})"), None
         raise CalibrationError(
-            f"zoom axis does not change the picture (zoom {z_next:g} units looks like the "
-            f"previous step): check the zoom motor and its coupling to the lens"
-            f"{_lens_end_hint(z_prev)}"
+            f"zoom axis does not change the picture (zoom {z_next:g} units looks like zoom "
+            f"{z_prev:g}): {ctx.timing_hint()}check the zoom motor and its coupling to the lens"
         )
     try:
         sim = similarity_between(before, after)
     except WeakMatch as exc:
         return str(exc).split(":")[0], None
     if abs(sim.scale - 1.0) < 0.002 and abs(sim.tx_px) < STILL_PX and abs(sim.ty_px) < STILL_PX:
+        if not first:
+            return (f"the scale stopped changing past zoom {z_prev:g} units (scale {sim.scale:.4f}; if the "
+                    f"lens ends there, pass --zoom-max {z_prev:g})"), None
         raise CalibrationError(
-            f"zoom axis does not change the picture (scale {sim.scale:.4f} from the previous step to "
-            f"zoom {z_next:g} units): check the zoom motor and its coupling to the lens"
-            f"{_lens_end_hint(z_prev)}"
+            f"zoom axis does not change the picture (scale {sim.scale:.4f} from zoom {z_prev:g} to "
+            f"{z_next:g} units): {ctx.timing_hint()}check the zoom motor and its coupling to the lens"
         )
     if sim.residual_px > s.max_zoom_residual_px:
         raise MeasurementError(
@@ -164,7 +169,7 @@ def zoom_curve_from_samples(
     for sample, (_, fm) in zip(samples, fitted, strict=True):
         sample["fitted"] = fm
     rows = list(fitted)
-    z_meas, extension = zs[-1], ""
+    z_meas, extension, extension_sigma = zs[-1], "", 0.0
     if z_meas < z_end - 1e-6:
         # The scene ran out of detail: carry on along the line through the measured steps (a real
         # lens's m(z) is close to linear in its drive position; the file and printout say so).
@@ -172,6 +177,8 @@ def zoom_curve_from_samples(
         m_end = max(line.slope * z_end + line.intercept, rows[-1][1] + 1e-6)
         rows.append((float(z_end), float(m_end)))
         extension = f"linear fit of the {len(samples)} measured points (slope {line.slope:.5f} x per unit)"
+        extension_sigma = extrapolation_sigma(zs, [x["magnification"] for x in samples], line.slope_sigma,
+                                              z_end)
         ctx.progress(
             f"  zoom measured up to {z_meas:g} units ({stopped}); table extended to {z_end:g} units by a "
             f"{extension}"
@@ -192,13 +199,19 @@ def zoom_curve_from_samples(
         extension=extension,
         steps_units=tuple(float(x.get("step_units", 0.0)) for x in samples[1:]),
         halvings=halvings,
+        extension_sigma=extension_sigma,
     )
 
 
-def _lens_end_hint(z_last_units: float) -> str:
-    if z_last_units <= 0:
-        return ""
-    return f"; if the lens ends near zoom {z_last_units:g} units, pass --zoom-max at or below its end"
+def extrapolation_sigma(zs: Sequence[float], ms: Sequence[float], slope_sigma: float, z_end: float) -> float:
+    """The standard error an extrapolated magnification at `z_end` adds to the measured end's: the
+    slope's uncertainty times the distance past the last measured point. The slope's uncertainty is the
+    larger of the line fit's and the spread of the measured steps' own slopes (how far the curve
+    strays from a line where it was seen), so it grows with the distance even for a clean fit."""
+    z, m = np.asarray(zs, dtype=np.float64), np.asarray(ms, dtype=np.float64)
+    local = np.diff(m) / np.maximum(np.diff(z), 1e-9)
+    spread = float(np.std(local, ddof=1)) if local.size >= 2 else 0.0
+    return float(max(slope_sigma, spread) * max(z_end - float(z[-1]), 0.0))
 
 
 def _strict_table(rows: Sequence[tuple[float, float]]) -> tuple[tuple[float, float], ...]:

@@ -76,7 +76,9 @@ def _parse_steps(value: str) -> list[str]:
     type=float,
     default=0.0,
     show_default=True,
-    help="Seconds to wait after each move before taking a frame (a real camera: about 0.3).",
+    help="The least time to wait after a move, seconds. After each move frames are taken until the "
+    "picture settles (two consecutive frames within the noise floor, up to 2 s) whatever this is; raise "
+    "it for a camera whose picture lags the mount by more than that.",
 )
 @click.option(
     "--plot",

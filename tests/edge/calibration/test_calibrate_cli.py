@@ -286,11 +286,15 @@ def test_noisy_camera_that_does_not_see_the_mount_move() -> None:
 
 
 def test_zoom_past_the_lens_end_says_where_it_stopped(tmp_path: Path) -> None:
+    """A curve that stops changing after measured steps ends there and is extrapolated, the file written
+    (only a zoom that changes nothing from the start is a motor fault)."""
     camera = CAMERA.replace("zoom_max=600.0", "zoom_max=200.0")  # the lens ends before the zoom travel
     result = invoke("--port", PORT, "--camera", camera, "--out", str(tmp_path / "c.json"), "--yes")
-    assert result.exit_code != 0
-    assert "zoom axis does not change the picture" in result.output and "--zoom-max" in result.output
-    assert not (tmp_path / "c.json").exists()
+    assert result.exit_code == 0, result.output
+    assert "stopped changing past zoom" in result.output and "--zoom-max" in result.output
+    assert "check the zoom motor" not in result.output
+    data = json.loads((tmp_path / "c.json").read_text())
+    assert data["methods"]["zoom"]["measured_to_units"] < data["methods"]["zoom"]["extended_to_units"]
 
 
 def test_move_optics_to_lands_the_optics_on_target_from_either_side() -> None:

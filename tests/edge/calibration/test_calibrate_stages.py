@@ -182,7 +182,7 @@ def test_noisy_measurement_retries_then_fails_with_the_figure() -> None:
     with pytest.raises(
         CalibrationError, match=r"failed after 3 attempts.*residual \d+\.\d+ px exceeds 0.6 px"
     ):
-        run(mount, jittery)
+        run(mount, jittery, settle_max_s=1e-3)  # no settling wait: each frame as the shaking camera gives it
 
 
 @pytest.mark.parametrize(
