@@ -31,12 +31,15 @@ class Daemon:
     server: Any
     camera: Any
     notifier: Any
+    recorder: Any = None  # `--record`: edge.daemon.record.Recorder
 
     def stop(self) -> None:
         """Abort/park/close through the service (requests still arriving get 503 "shutting down" and
         the one in flight its answer), then stop the API and close the camera. Idempotent."""
         self.service.shutdown()
         self.server.stop()
+        if self.recorder is not None:  # after the last look: its file gets its summary and footer
+            self.recorder.close()
         self.camera.close()
         self.notifier.close()
 
@@ -115,6 +118,16 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
         except (BundleError, ValueError, OSError) as exc:
             raise click.ClickException(f"bundle {config.bundle}: {exc}") from None
         log_event("bundle_loaded", bundle=config.bundle, ms=(time.monotonic() - t0) * 1000)
+    recorder = None
+    if config.record:
+        from edge.daemon.record import open_recorder
+
+        try:
+            recorder = open_recorder(config, runtime)
+        except ImportError as exc:  # one line: which extra to install
+            raise click.ClickException(str(exc)) from None
+        except OSError as exc:
+            raise click.ClickException(f"--record {config.record}: {exc}") from None
     limits = camera_model = None
     if config.calibration:
         from edge.calibration.file import CalibrationFileError, load_calibration
@@ -138,6 +151,7 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
                           notifier=notifier,
                           fault_injector=_inject_sim_fault if config.debug_faults else None)
         service_box.append(service)
+        service.recorder = recorder
         service.open_mount()
         notifier.status("opening the camera")
         is_sim = str(config.camera).startswith("sim:")
@@ -158,8 +172,10 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
             service_box[0].shutdown(park=False)
         if camera is not None:
             camera.close()
+        if recorder is not None:
+            recorder.close()
         raise click.ClickException(f"start-up failed: {exc}") from None
-    return Daemon(config, service, server, camera, notifier)
+    return Daemon(config, service, server, camera, notifier, recorder)
 
 
 def _config_from(config_path: str | None, options: dict[str, Any]) -> Any:
@@ -227,6 +243,13 @@ class _Numbers(click.ParamType):
 @click.option("--max-body-bytes", type=int, help="Largest request body  [default: 16384]")
 @click.option("--max-instruction-chars", type=int, help="Longest instruction  [default: 500]")
 @click.option("--frames-kept", type=int, help="Before/after frames kept for /v1/frame.jpg?id=  [default: 16]")
+@click.option("--record", type=click.Path(file_okay=False),
+              help="Record every look to rotating MCAP files in DIR (the `record` extra)  [default: off]")
+@click.option("--record-max-bytes", type=int, help="All recordings in DIR together  [default: 4 GiB]")
+@click.option("--record-file-bytes", type=int, help="One recording file, then the next  [default: 256 MiB]")
+@click.option("--record-file-s", type=float, help="One recording file's age, seconds  [default: 3600]")
+@click.option("--record-min-free-bytes", type=int,
+              help="Recording pauses while the disk has less free  [default: 1 GiB]")
 @click.option("--wait-for-port", "wait_for_port_s", type=click.FloatRange(min=0), default=0.0,
               show_default=True, help="Wait up to this many seconds for a device --port to appear (a "
                                       "mount powered after boot); 0 fails at once.")

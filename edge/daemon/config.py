@@ -120,6 +120,12 @@ class EdgeConfig:
     frames_kept: int = 16                    # after-frames kept for /v1/frame.jpg?id=
     log_level: str = "info"                  # one of LOG_LEVELS
     debug_faults: bool = False               # POST /v1/debug/fault; only honoured with sim://
+    # `run --record DIR`: every look to rotating MCAP files in DIR (edge.daemon.record; None = off)
+    record: str | None = None
+    record_max_bytes: int = 4 << 30          # every recording in DIR together
+    record_file_bytes: int = 256 << 20       # one file, then the next
+    record_file_s: float = 3600.0            # one file's age, then the next
+    record_min_free_bytes: int = 1 << 30     # recording pauses while the disk's free space is below
 
     def __post_init__(self) -> None:
         try:
@@ -167,6 +173,10 @@ _CHOICES = {"bridge": BRIDGES, "start_pose": START_POSES, "home_on_start": HOME_
 _POSITIVE = {"queue_size", "deadline_s", "move_timeout_s", "max_body_bytes", "max_instruction_chars",
              "threads", "frames_kept"}
 _NON_NEGATIVE = {"settle_ms"}
+
+
+_POSITIVE |= {"record_max_bytes", "record_file_bytes", "record_file_s"}  # the recorder's caps
+_NON_NEGATIVE |= {"record_min_free_bytes"}
 
 
 def _coerce(key: str, value: Any, where: str) -> Any:

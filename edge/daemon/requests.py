@@ -14,6 +14,7 @@ from edge.daemon.frames import decision_to_dict
 from edge.daemon.job import Job
 from edge.daemon.logs import log_event, ms_since, pose_text
 from edge.daemon.looks import box_meets_criterion, look_sequence
+from edge.daemon.record import LookToRecord
 from firmware_bridge import Mount, MountTimeout, Pose
 
 
@@ -129,6 +130,7 @@ class RequestHandlers:
         self._check(job, "the frame")
         t = time.monotonic()
         frame = self.grab()
+        before_ns = time.time_ns()  # the recording's log time of this frame (edge.daemon.record)
         before_id = self.frames.put(frame)
         timings["frame"] = ms_since(t)
         start = mount.position()
@@ -169,12 +171,18 @@ class RequestHandlers:
             self._check(job, "the after-frame")
             t = time.monotonic()
             after = self.grab()
+            after_ns = time.time_ns()
             timings["after_frame"] = ms_since(t)
             out["after_frame_url"] = f"/v1/frame.jpg?id={self.frames.put(after)}"
         final = mount.position()
         out["final_pose"] = final.to_dict()
         timings["total"] = ms_since(t_all)
         out["timings_ms"] = timings
+        recorder = getattr(self, "recorder", None)  # `run --record`: edge.daemon.record.Recorder
+        if recorder is not None:  # queued only: the recorder's thread writes it
+            out["look_id"] = recorder.submit(LookToRecord(
+                out, frame, after if out["executed"] else None, limits, before_ns,
+                after_ns if out["executed"] else None, self.camera_model))
         self.metrics.observe("eyevla_look_seconds", timings["total"] / 1000)
         log_event("look_done", id=job.id, instruction=p["instruction"], source=p["action_source"],
                   pan=action.pan_deg, tilt=action.tilt_deg, zoom=action.zoom_units,
