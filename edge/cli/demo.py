@@ -15,7 +15,8 @@ from typing import Any
 
 import click
 
-from edge.cli.run import _box, assemble, describe_look
+from edge.cli.options import EVAL_SOURCES, action_source_option
+from edge.cli.run import _box, assemble, describe_look, load_runtime
 
 DEMO_INSTRUCTIONS = ("What is the brand of the {label}?", "Zoom in on the {label}.",
                      "Read the text on the {label}.")
@@ -29,9 +30,10 @@ DEMO_INSTRUCTIONS = ("What is the brand of the {label}?", "Zoom in on the {label
 @click.option("--seed", type=int, default=1, show_default=True,
               help="Generated scene (of the reference model's camera and scene flavour).")
 @click.option("-n", "--n", "n_looks", type=int, default=3, show_default=True, help="Instructions to send.")
-@click.option("--action-source", type=click.Choice(["model", "geometry", "check"]), default="model",
-              show_default=True, help="Action from the model, from its box by the geometry, or both "
-                                      "compared (check: both printed and drawn).")
+@action_source_option(EVAL_SOURCES, default="model",
+                      help="Action from the model, from its box by the geometry, both compared (check: "
+                           "both printed and drawn), or oracle: the TRUE box through the geometry, no "
+                           "model (the mount, camera and scoring end to end).")
 def demo(bundle: str, out: str, seed: int, n_looks: int, action_source: str) -> None:
     """With nothing connected: mock firmware + virtual camera + reference model, a few looks via the API."""
     from edge.daemon.api import ApiClient
@@ -49,8 +51,10 @@ def demo(bundle: str, out: str, seed: int, n_looks: int, action_source: str) -> 
     say = click.echo
     say("eyevla-edge demo: mock GRBL firmware on a pty, a virtual PTZ camera on a generated scene, "
         "the daemon and its HTTP API on loopback.")
+    oracle = action_source == "oracle"
+    is_reference = bundle == REFERENCE
     try:
-        if bundle == REFERENCE:
+        if is_reference and not oracle:
             say("model: the shipped reference EyeVLA (docs/reference-model.md), trained on generated scenes "
                 "of this virtual camera")
         bundle = resolve_bundle(bundle)
@@ -59,11 +63,20 @@ def demo(bundle: str, out: str, seed: int, n_looks: int, action_source: str) -> 
     camera_spec = f"{REFERENCE_CAMERA_SPEC}&seed={seed}"
     config = load_config(None, {
         "port": "sim://?fast=1", "camera": camera_spec, "bundle": bundle, "listen": "127.0.0.1:0",
-        "start_pose": "home", "settle_ms": 0.0, "action_source": action_source, "park": True,
-        "threads": 1,
+        "start_pose": "home", "settle_ms": 0.0, "action_source": "model" if oracle else action_source,
+        "park": True, "threads": 1,
     }, default_path=Path("/nonexistent"))
     t0 = time.monotonic()
-    daemon = assemble(config)
+    target: list[str] = []  # the label of the look in progress, for the oracle's truth box
+    runtime = None
+    if oracle:
+        runtime = _oracle_runtime(config, lambda: target)
+        say("oracle: each look acts on the target's TRUE box (from the generated scene) through the camera "
+            "geometry; no model runs. It checks the mount, the camera, the geometry and the scoring.")
+    expectation = _expectation(n_looks, is_reference, oracle)
+    daemon = assemble(config, runtime=runtime)
+    if oracle:
+        runtime.camera = daemon.camera
     say(f"daemon ready on {daemon.server.address} in {time.monotonic() - t0:.1f} s "
         f"(bundle verified, mock homed, model warm)")
     out_dir = Path(out)
@@ -72,9 +85,11 @@ def demo(bundle: str, out: str, seed: int, n_looks: int, action_source: str) -> 
     camera = daemon.camera
     labels = _visible_labels(camera)
     verdicts = []
+    say(expectation.before)
     try:
         for i in range(n_looks):
             label = labels[i % len(labels)]
+            target[:] = [label]
             instruction = DEMO_INSTRUCTIONS[i % len(DEMO_INSTRUCTIONS)].format(label=label)
             say(f"\n[{i + 1}/{n_looks}] POST /v1/look {json.dumps({'instruction': instruction})}")
             try:
@@ -101,9 +116,84 @@ def demo(bundle: str, out: str, seed: int, n_looks: int, action_source: str) -> 
     finally:
         daemon.stop()
     met = sum(verdicts)
-    say(f"\ncompletion criterion met {met}/{len(verdicts)}. Mount parked. Frames in {out_dir}/.")
+    say(f"\ncompletion criterion met {met}/{len(verdicts)}{expectation.after(met, len(verdicts))}. "
+        f"Mount parked. Frames in {out_dir}/.")
     if len(verdicts) < n_looks:
         sys.exit(1)
+
+
+class _OracleRuntime:
+    """The demo's `oracle` source behind the daemon's API: every decision from the target's TRUE box
+    (`edge.eval.sources.TruthRuntime`), whatever source the request names. The camera and the label
+    are the demo's; the daemon never sees the truth."""
+
+    def __init__(self, runtime: Any, label: Any):
+        from edge.eval.sources import TruthRuntime
+
+        self.camera: Any = None
+        self._label = label
+        self._truth = TruthRuntime(runtime, self._truth_box)
+        self.runtime = runtime
+
+    def _truth_box(self) -> Any:
+        label = self._label()
+        return self.camera.targets().get(label[0]) if self.camera is not None and label else None
+
+    def decide(self, frame_bgr: Any, instruction: str, **kw: Any) -> Any:
+        if self.camera is None or not self._label():  # the daemon's warm-up decision: the model's
+            return self.runtime.decide(frame_bgr, instruction, **kw)
+        return self._truth.decide(frame_bgr, instruction, **{**kw, "action_source": "oracle"})
+
+    def __getattr__(self, name: str) -> Any:  # input_size, providers_in_use, ...: the wrapped runtime's
+        return getattr(self.runtime, name)
+
+
+def _oracle_runtime(config: Any, label: Any) -> _OracleRuntime:
+    from edge.inference.bundle import BundleError
+
+    try:
+        return _OracleRuntime(load_runtime(config), label)
+    except (BundleError, ValueError, OSError) as exc:
+        raise click.ClickException(f"bundle {config.bundle}: {exc}") from None
+
+
+class _Expectation:
+    """What the looks should give, said before them, and the count set against it after."""
+
+    def __init__(self, before: str, rate: float | None, measured: bool = True):
+        self.before, self.rate, self.measured = before, rate, measured
+
+    def after(self, met: int, looks: int) -> str:
+        if self.rate is None or not looks:
+            return ""
+        if not self.measured:
+            return f" (expected {self.rate * looks:.0f} of {looks})"
+        return f" (expected about {self.rate * looks:.1f} of {looks} at the measured CR@1 {self.rate:.1%})"
+
+
+def _expectation(n_looks: int, is_reference: bool, oracle: bool) -> _Expectation:
+    """The line printed before the looks: the model's measured held-out accuracy and what to expect,
+    read from `edge/reference_eval.json` (written when the model is shipped), never typed here."""
+    from edge.inference.reference import load_reference_eval
+
+    if oracle:
+        return _Expectation("expect: every look completes (the true box through the geometry); one that "
+                            "does not points at the mount, the camera model or the scoring", 1.0,
+                            measured=False)
+    if not is_reference:
+        return _Expectation("expect: no measured accuracy for this bundle (edge/reference_eval.json is the "
+                            "shipped model's); `eyevla-edge eval --bundle DIR` measures it", None)
+    ev = load_reference_eval()
+    if ev is None:
+        return _Expectation("expect: the reference model's measured accuracy is missing from this install "
+                            "(edge/reference_eval.json); docs/reference-model.md has it", None)
+    stale = "" if ev.current else " (measured on another build of the bundle than the one installed)"
+    return _Expectation(
+        f"expect: the reference model's measured held-out accuracy{stale}: IoU>0.5 {ev.iou_hit:.1%}, "
+        f"completion CR@1 {ev.cr_first:.1%} over {ev.episodes} episodes (seed {ev.seed}; {ev.source}). So "
+        f"about {ev.expected(n_looks):.1f} of these {n_looks} looks should complete, and none with "
+        f"probability {ev.chance_of_none(n_looks):.0%}: a weak toy model, not a broken pipeline "
+        f"(`--action-source oracle` shows the pipeline completing)", ev.cr_first)
 
 
 def _save_demo_frames(client: Any, got: dict[str, Any], camera: Any, stem: Path, instruction: str,

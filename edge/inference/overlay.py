@@ -15,10 +15,12 @@ from typing import Any
 
 import numpy as np
 
-BOX_BGR = (60, 220, 60)  # green: the target box the model wrote
-VIEW_BGR = (0, 200, 255)  # amber: where the camera will look after the action
-GEOMETRY_BGR = (255, 200, 0)  # light blue: where the geometry's action (from the box) would look
-TRUTH_BGR = (230, 60, 230)  # magenta: the target's true box (simulated scenes)
+# The overlay's colours are none that the generated scenes draw objects in (edge.sim.scene's appearance
+# colours: red, blue, green, yellow, magenta, white, orange, purple), so a box never reads as an object.
+BOX_BGR = (255, 255, 0)  # cyan: the target box the model wrote
+VIEW_BGR = (114, 128, 250)  # salmon: where the camera will look after the action
+GEOMETRY_BGR = (255, 0, 140)  # violet: where the geometry's action (from the box) would look
+TRUTH_BGR = (0, 255, 128)  # lime: the target's true box (simulated scenes)
 TEXT_BGR = (255, 255, 255)
 OUTLINE_BGR = (0, 0, 0)  # a dark rim under every line, so it shows on light and dark scenes alike
 
@@ -78,8 +80,8 @@ def _text_scale(w: int, h: int) -> float:
     return max(0.35, min(w, h) / 900)
 
 
-def draw_caption(img: np.ndarray, lines: Sequence[str]) -> None:
-    """White text lines on a black band at the top of the frame, in place."""
+def draw_caption(img: np.ndarray, lines: Sequence[str]) -> int:
+    """White text lines on a black band at the top of the frame, in place; returns the band's height."""
     import cv2
 
     h, w = img.shape[:2]
@@ -90,27 +92,43 @@ def draw_caption(img: np.ndarray, lines: Sequence[str]) -> None:
         cv2.rectangle(img, (0, y), (min(w, tw + 8), y + th + base + 8), (0, 0, 0), -1)
         cv2.putText(img, line, (4, y + th + 4), cv2.FONT_HERSHEY_SIMPLEX, scale, TEXT_BGR, 1, cv2.LINE_AA)
         y += th + base + 8
+    return y
 
 
-def draw_legend(img: np.ndarray, items: Sequence[tuple[str, tuple[int, int, int]]]) -> None:
-    """A key in the bottom-left corner, in place: one coloured swatch and its name a row."""
+def place_legend(img: np.ndarray, items: Sequence[tuple[str, tuple[int, int, int]]],
+                 avoid: Sequence[Sequence[float]] = (), top_margin: int = 0
+                 ) -> tuple[np.ndarray, tuple[int, int, int, int] | None]:
+    """Draw the key where it covers none of the boxes in `avoid` (frame pixels): the first free corner
+    of bottom-left, bottom-right, top-right, top-left (below `top_margin`, the caption band); when every
+    corner would cover a box, in a strip added below the frame. Returns (the image, possibly taller,
+    and the key's rectangle (x1, y1, x2, y2) in it), in place when the key fits in the frame."""
     import cv2
 
     if not items:
-        return
+        return img, None
     h, w = img.shape[:2]
     scale = _text_scale(w, h)
     sizes = [cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, scale, 1) for name, _ in items]
     row = max(th + base for (_, th), base in sizes) + 6
-    swatch = row - 6
-    width = max(tw for (tw, _), _ in sizes) + swatch + 14
-    top = h - row * len(items) - 4
-    cv2.rectangle(img, (0, top), (min(w, width), h), (0, 0, 0), -1)
+    kw, kh = min(w, max(tw for (tw, _), _ in sizes) + row + 8), row * len(items) + 4
+    corners = [(0, h - kh), (w - kw, h - kh), (w - kw, top_margin), (0, top_margin)]
+    pad = line_thickness(w, h) + 2
+
+    def free(x: int, y: int) -> bool:
+        return y >= top_margin and not any(
+            b[0] - pad < x + kw and x < b[2] + pad and b[1] - pad < y + kh and y < b[3] + pad for b in avoid)
+    spot = next(((x, y) for x, y in corners if free(x, y)), None)
+    if spot is None:  # every corner holds a box: the key goes below the frame
+        img = np.vstack([img, np.zeros((kh, w, 3), img.dtype)])
+        spot = (0, h)
+    x0, y0 = spot
+    cv2.rectangle(img, (x0, y0), (x0 + kw - 1, y0 + kh - 1), (0, 0, 0), -1)
     for i, (name, colour) in enumerate(items):
-        y = top + 4 + i * row
-        cv2.rectangle(img, (4, y), (4 + swatch, y + swatch), colour, -1)
-        cv2.putText(img, name, (swatch + 10, y + swatch), cv2.FONT_HERSHEY_SIMPLEX, scale, TEXT_BGR, 1,
+        y = y0 + 4 + i * row
+        cv2.rectangle(img, (x0 + 4, y), (x0 + 4 + row - 6, y + row - 6), colour, -1)
+        cv2.putText(img, name, (x0 + row + 4, y + row - 6), cv2.FONT_HERSHEY_SIMPLEX, scale, TEXT_BGR, 1,
                     cv2.LINE_AA)
+    return img, (x0, y0, x0 + kw, y0 + kh)
 
 
 def _in_frame(box: Sequence[float], w: int, h: int) -> bool:
@@ -160,9 +178,9 @@ def annotate(frame_bgr: np.ndarray, *, camera: Any = None, pose: Any = (0.0, 0.0
             legend.append((name if _in_frame(b, w, h) else f"{name}: outside the frame", colour))
     if caption is None and action is not None:
         caption = f"{_action_text(action)}  ({action_source}{', camera assumed' if assumed else ''})"
-    draw_caption(img, [line for line in (caption, instruction) if line])
-    draw_legend(img, legend)
-    return img
+    band = draw_caption(img, [line for line in (caption, instruction) if line])
+    drawn = [b for b in (truth, box) if b is not None]
+    return place_legend(img, legend, avoid=drawn, top_margin=band)[0]
 
 
 def draw_decision(frame_bgr: np.ndarray, decision: Any, camera: Any = None, pose: Any = (0.0, 0.0, 0.0),

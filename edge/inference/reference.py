@@ -12,6 +12,9 @@ zoom table, "appearance" scenes at half scale). `eyevla-edge eval` and the demo 
 
 from __future__ import annotations
 
+import hashlib
+import json
+from dataclasses import dataclass
 from pathlib import Path
 
 REFERENCE = "reference"
@@ -37,3 +40,49 @@ def resolve_bundle(value: str | None) -> str:
         raise ReferenceBundleMissing(f"the reference bundle is missing from this install ({path}); "
                                      f"reinstall eyevla-edge, or pass --bundle DIR")
     return str(path)
+
+
+# ---------------------------------------------------------------------------------- its measured accuracy
+REFERENCE_EVAL_FILE = "reference_eval.json"  # beside the bundle (package data), not in it: the bundle's
+# manifest lists its own files, and shipping a bundle rewrites that folder
+
+
+@dataclass(frozen=True)
+class ReferenceEval:
+    """The reference model's measured held-out accuracy (`edge/reference_eval.json`): the share of
+    episodes with IoU > 0.5 and the completion rate after one look (CR@1), over `episodes` episodes of
+    seed `seed`. `current`: it names the manifest of the bundle installed (False: another build)."""
+
+    iou_hit: float
+    cr_first: float
+    episodes: int
+    seed: int
+    source: str
+    current: bool
+
+    def expected(self, looks: int) -> float:
+        """Completed looks to expect out of `looks` single looks at this completion rate."""
+        return self.cr_first * looks
+
+    def chance_of_none(self, looks: int) -> float:
+        """The probability that none of `looks` independent looks completes."""
+        return (1.0 - self.cr_first) ** looks
+
+
+def reference_eval_path() -> Path:
+    return Path(__file__).resolve().parent.parent / REFERENCE_EVAL_FILE
+
+
+def load_reference_eval(path: Path | None = None) -> ReferenceEval | None:
+    """The reference model's measured accuracy, or None when the file is missing or unreadable."""
+    path = path or reference_eval_path()
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        manifest = reference_bundle_dir() / "manifest.json"
+        digest = hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None
+        return ReferenceEval(iou_hit=float(data["iou_hit"]), cr_first=float(data["cr_first"]),
+                             episodes=int(data["episodes"]), seed=int(data["seed"]),
+                             source=str(data.get("source", path.name)),
+                             current=digest is not None and data.get("bundle_manifest_sha256") == digest)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
