@@ -29,6 +29,11 @@ from edge.calibration.stage import (
     retrying,
 )
 
+# How far a lens's m(z) is taken to stray from the line fitted to its measured part, per unit of slope,
+# where it was not measured (a 1-sigma guess, stated in the file's method; real zoom lenses are close to
+# linear in their drive position, not exactly).
+ASSUMED_SLOPE_REL = 0.1
+
 
 # ---------------------------------------------------------------------------------- 3. zoom curve
 def measure_zoom_curve(ctx: Context, start: tuple[float, float]) -> ZoomCurve:
@@ -176,9 +181,11 @@ def zoom_curve_from_samples(
         line = robust_line_fit(zs, [x["magnification"] for x in samples])
         m_end = max(line.slope * z_end + line.intercept, rows[-1][1] + 1e-6)
         rows.append((float(z_end), float(m_end)))
-        extension = f"linear fit of the {len(samples)} measured points (slope {line.slope:.5f} x per unit)"
-        extension_sigma = extrapolation_sigma(zs, [x["magnification"] for x in samples], line.slope_sigma,
-                                              z_end)
+        extension = (f"linear fit of the {len(samples)} measured points (slope {line.slope:.5f} x per unit; "
+                     f"its 1-sigma taken as at least {ASSUMED_SLOPE_REL:.0%} of the slope past the measured "
+                     f"end)")
+        extension_sigma = extrapolation_sigma(zs, [x["magnification"] for x in samples], line.slope,
+                                              line.slope_sigma, z_end)
         ctx.progress(
             f"  zoom measured up to {z_meas:g} units ({stopped}); table extended to {z_end:g} units by a "
             f"{extension}"
@@ -203,15 +210,18 @@ def zoom_curve_from_samples(
     )
 
 
-def extrapolation_sigma(zs: Sequence[float], ms: Sequence[float], slope_sigma: float, z_end: float) -> float:
+def extrapolation_sigma(zs: Sequence[float], ms: Sequence[float], slope: float, slope_sigma: float,
+                        z_end: float) -> float:
     """The standard error an extrapolated magnification at `z_end` adds to the measured end's: the
-    slope's uncertainty times the distance past the last measured point. The slope's uncertainty is the
-    larger of the line fit's and the spread of the measured steps' own slopes (how far the curve
-    strays from a line where it was seen), so it grows with the distance even for a clean fit."""
+    slope's uncertainty times the distance past the last measured point. That uncertainty is the
+    largest of the line fit's, the spread of the measured steps' own slopes (how far the curve strays
+    from a line where it was seen) and `ASSUMED_SLOPE_REL` of the slope (the line is an assumption
+    where nothing was seen), so it grows with the distance even when the measured part is a clean line."""
     z, m = np.asarray(zs, dtype=np.float64), np.asarray(ms, dtype=np.float64)
     local = np.diff(m) / np.maximum(np.diff(z), 1e-9)
     spread = float(np.std(local, ddof=1)) if local.size >= 2 else 0.0
-    return float(max(slope_sigma, spread) * max(z_end - float(z[-1]), 0.0))
+    sigma = max(slope_sigma, spread, ASSUMED_SLOPE_REL * abs(slope))
+    return float(sigma * max(z_end - float(z[-1]), 0.0))
 
 
 def _strict_table(rows: Sequence[tuple[float, float]]) -> tuple[tuple[float, float], ...]:

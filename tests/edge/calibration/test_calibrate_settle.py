@@ -75,14 +75,18 @@ def test_a_zoom_that_changes_nothing_from_the_start_is_a_motor_fault():
 
 
 def test_the_extrapolation_uncertainty_grows_with_the_distance():
-    from edge.calibration.zoom import extrapolation_sigma
+    from edge.calibration.zoom import ASSUMED_SLOPE_REL, extrapolation_sigma
 
     zs = [10.0, 50.0, 100.0, 160.0, 230.0]
     ms = [1.10, 1.49, 2.02, 2.61, 3.35]  # steps' slopes 0.00975 .. 0.0106 x per unit
-    near, far = extrapolation_sigma(zs, ms, 0.0, 300.0), extrapolation_sigma(zs, ms, 0.0, 600.0)
+    slope = 0.0103
+    near, far = (extrapolation_sigma(zs, ms, slope, 0.0, z) for z in (300.0, 600.0))
     assert near > 0 and far == pytest.approx(near * (600 - 230) / (300 - 230))
-    assert extrapolation_sigma(zs, ms, 0.0, 230.0) == 0.0  # measured to the end: nothing added
-    assert extrapolation_sigma(zs, ms, 0.01, 330.0) == pytest.approx(0.01 * 100)  # the fit's, if larger
+    assert extrapolation_sigma(zs, ms, slope, 0.0, 230.0) == 0.0  # measured to the end: nothing added
+    assert extrapolation_sigma(zs, ms, slope, 0.01, 330.0) == pytest.approx(0.01 * 100)  # the fit's: larger
+    line = [1.0 + 0.011 * z for z in zs]  # a perfect line: still the assumption's error, not zero
+    assert extrapolation_sigma(zs, line, 0.011, 0.0, 997.0) == pytest.approx(
+        ASSUMED_SLOPE_REL * 0.011 * (997 - 230))
 
 
 def test_an_extrapolated_magnification_max_carries_the_extrapolation_error():

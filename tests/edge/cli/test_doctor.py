@@ -86,7 +86,8 @@ def test_a_bad_config_and_an_unopenable_camera_fail(tmp_path):
 
 def test_versions_are_judged_against_the_lock_and_the_ranges(tmp_path):
     lock = tmp_path / "device.txt"
-    lock.write_text("numpy==0.0.1 ; python_full_version >= '3.10'\nclick==1.0 ; python_full_version < '3.10'\n")
+    lock.write_text("numpy==0.0.1 ; python_full_version >= '3.10'\n"
+                    "click==1.0 ; python_full_version < '3.10'\n")
     found = {c.name: c for c in checks.check_dependencies(lock)}
     assert found["numpy"].level == "warn" and "the tested lock has 0.0.1" in found["numpy"].detail
     assert found["click"].level == "ok"  # its pin is for another Python
