@@ -156,6 +156,18 @@ def _embed_prompt(ort_model: OrtBundle, prompt: Prompt, image_pad_id: int) -> np
     return embeds
 
 
+def prefill(ort_model: OrtBundle, prompt: Prompt) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The prompt through the decoder as the runtime feeds it: the fixed head (up to the first image
+    pad) in one call, the rest in a second (edge.inference.runtime.Runtime._prompt_head)."""
+    pad = ort_model.bundle.prompt.token_ids["image_pad"]
+    embeds = _embed_prompt(ort_model, prompt, pad)
+    h = int(np.argmax(prompt.input_ids == pad))
+    past = ort_model.empty_past()
+    if h > 0:
+        _, past = ort_model.step(embeds[:, :h], prompt.positions[:, None, :h], past)
+    return ort_model.step(embeds[:, h:], prompt.positions[:, None, h:], past)
+
+
 def _next_positions(prompt: Prompt, start: int, k: int) -> np.ndarray:
     """Positions [3, 1, k] of generated tokens at sequence indices start..start+k-1."""
     return np.broadcast_to(np.arange(start, start + k) + prompt.rope_delta, (3, 1, k)).astype(np.int64)
@@ -164,10 +176,8 @@ def _next_positions(prompt: Prompt, start: int, k: int) -> np.ndarray:
 def ort_greedy(ort_model: OrtBundle, prompt: Prompt, steps: int, grammar=None) -> list[int]:
     """Greedy tokens from the bundle: full-vocabulary argmax, or under `grammar` (edge.inference.grammar) with
     logits only for the allowed rows and forced runs appended several tokens per decoder call."""
-    pad = ort_model.bundle.prompt.token_ids["image_pad"]
     eos = set(ort_model.text.eos_token_ids)
-    hidden, past = ort_model.step(_embed_prompt(ort_model, prompt, pad),
-                                  prompt.positions[:, None, :], ort_model.empty_past())
+    hidden, past = prefill(ort_model, prompt)
     out: list[int] = []
     state = grammar.initial_state() if grammar is not None else None
     while len(out) < steps:
@@ -310,7 +320,6 @@ def choice_logits(model, ort_model: OrtBundle, prompt: Prompt, grammar, answer: 
     `answer` (transformers' constrained output), both sides teacher-forced on it."""
     import torch
 
-    pad = ort_model.bundle.prompt.token_ids["image_pad"]
     steps: list[np.ndarray] = []  # the legal ids before each answer token that had a choice
     at: list[int] = []
     state = grammar.initial_state()
@@ -331,8 +340,7 @@ def choice_logits(model, ort_model: OrtBundle, prompt: Prompt, grammar, answer: 
     with torch.no_grad():
         logits = model(**_torch_inputs(model, full)).logits[0].float().numpy()
     # the bundle: the prompt, then the answer up to each choice (the graph gives the last position's state)
-    hidden, past = ort_model.step(_embed_prompt(ort_model, prompt, pad), prompt.positions[:, None, :],
-                                  ort_model.empty_past())
+    hidden, past = prefill(ort_model, prompt)
     out, fed = [], 0
     for j, allowed in zip(at, steps, strict=True):
         if j > fed:

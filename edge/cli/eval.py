@@ -55,7 +55,7 @@ def _bad(message: str) -> None:
               help="Virtual-camera template: truth camera keys, noise, blur, flavour (the episodes pick the "
                    "scene); the default is the reference model's camera.")
 @click.option("--compare", "compare_bundle", help="A second bundle on the same episodes: report agreement.")
-@click.option("--threads", type=int, default=1, show_default=True, help=THREADS_HELP)
+@click.option("--threads", type=int, default=0, show_default=True, help=THREADS_HELP)
 @providers_option
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @click.option("--quiet", "-q", is_flag=True,
@@ -82,8 +82,8 @@ def eval_command(bundle: str | None, episodes: int, seed: int, action_source: st
         if path is not None and not (Path(path) / "manifest.json").is_file():
             _bad(f"{name} {path}: no bundle there (no manifest.json); pass a directory from "
                  f"`eyevla-export build`")
-    if threads < 1:
-        _bad(f"--threads {threads} must be >= 1")
+    if threads < 0:
+        _bad(f"--threads {threads} must be >= 0 (0 = auto)")
     try:
         EpisodeSettings.from_spec(camera_spec)
         options = EvalOptions(episodes=episodes, seed=seed, action_source=action_source, max_looks=max_looks,

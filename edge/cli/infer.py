@@ -11,11 +11,11 @@ import click
 
 from edge.cli.options import action_source_option, joined, providers_option
 
-# One rule for `infer` and `run`: the EyeVLA-sized decode is a chain of small matrix products, where
-# extra intra-op threads mostly wait on each other (tiny bundle, 2-core host: 31 ms a decision on 1
-# thread, 103 ms on 2, 79 ms on onnxruntime's default).
-THREADS_HELP = ("onnxruntime intra-op threads. 1 is the fastest for the small models measured (extra "
-                "threads wait on each other); try more for a large model on a dedicated device.")
+# One rule for `infer`, `eval` and `run` (edge.inference.threads): small decoders decide fastest on one
+# thread (tiny bundle, 2-core host: 31 ms a decision on 1 thread, 103 ms on 2), a 7B one on every
+# physical core (57.6 s on 1 thread, 32.7 s on 2).
+THREADS_HELP = ("onnxruntime intra-op threads; 0 = auto: 1 for a decoder under 256 MiB (the fastest for "
+                "small models), every physical core for a larger one (the event=providers line says which).")
 
 
 def _interval(text: str | None, option: str) -> tuple[float, float] | None:
@@ -159,7 +159,7 @@ def _report(d: Any) -> str:
 @click.option("--pan-range", default=None, help="Reachable relative pan LO:HI in degrees (live limits).")
 @click.option("--tilt-range", default=None, help="Reachable relative tilt LO:HI in degrees.")
 @click.option("--zoom-range", default=None, help="Reachable zoom increase LO:HI in zoom units.")
-@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True, help=THREADS_HELP)
+@click.option("--threads", type=click.IntRange(min=0), default=0, show_default=True, help=THREADS_HELP)
 @providers_option
 @click.option("--no-spin", is_flag=True, help="Idle onnxruntime threads sleep instead of busy-waiting "
                                            "(faster when other processes share the cores).")

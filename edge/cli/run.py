@@ -223,7 +223,7 @@ class _Numbers(click.ParamType):
 @click.option("--home-on-start", type=click.Choice(["auto", "always", "never"]), help="Home at start-up.")
 @action_source_option(help="Default action source  [default: model]")
 @click.option("--park/--no-park", default=None, help="Park at home_pose on shutdown  [default: park]")
-@click.option("--threads", type=int, help=THREADS_HELP + "  [default: 1]")
+@click.option("--threads", type=int, help=THREADS_HELP + "  [default: 0]")
 @click.option("--queue-size", type=int, help="Requests that may wait for the mount  [default: 4]")
 @click.option("--deadline-s", type=float, help="Longest time a request may take, seconds  [default: 30]")
 @click.option("--settle-ms", type=float, help="Wait after a move before the after-frame, ms  [default: 100]")

@@ -115,7 +115,7 @@ class EdgeConfig:
     max_body_bytes: int = 16384
     max_instruction_chars: int = 500
     action_source: str = "model"             # one of ACTION_SOURCES
-    threads: int = 1                         # onnxruntime intra-op threads
+    threads: int = 0                         # onnxruntime intra-op threads; 0 = auto (edge.inference.threads)
     providers: tuple[str, ...] = ()          # onnxruntime execution providers (empty = CPU)
     frames_kept: int = 16                    # after-frames kept for /v1/frame.jpg?id=
     log_level: str = "info"                  # one of LOG_LEVELS
@@ -171,8 +171,8 @@ _FIELDS = {f.name: f for f in dataclasses.fields(EdgeConfig)}
 _CHOICES = {"bridge": BRIDGES, "start_pose": START_POSES, "home_on_start": HOME_ON_START,
             "action_source": ACTION_SOURCES, "log_level": LOG_LEVELS}
 _POSITIVE = {"queue_size", "deadline_s", "move_timeout_s", "max_body_bytes", "max_instruction_chars",
-             "threads", "frames_kept"}
-_NON_NEGATIVE = {"settle_ms"}
+             "frames_kept"}
+_NON_NEGATIVE = {"settle_ms", "threads"}  # threads = 0: auto
 
 
 _POSITIVE |= {"record_max_bytes", "record_file_bytes", "record_file_s"}  # the recorder's caps

@@ -305,6 +305,8 @@ class Service(RequestHandlers):
             out["mount"] = status.to_dict()
             out["limits"] = mount.limits.to_dict()
         out["providers"] = getattr(self.runtime, "providers_in_use", None)  # per graph (issue 16)
+        if getattr(self.runtime, "threads_why", None) is not None:
+            out["threads"] = {"intra_op": self.runtime.threads, "why": self.runtime.threads_why}
         return out
 
     def healthy(self) -> tuple[bool, str]:

@@ -60,6 +60,14 @@ class _DeviceArenas:
         bind(name, self.device, self.device_id, np.float32, shape, self.values[side][tensor].data_ptr())
 
 
+@dataclass(frozen=True)
+class PrefixKV:
+    """The KV cache of a prompt's first `length` positions (every layer tensor, flat [tensors, n])."""
+
+    length: int
+    kv: np.ndarray
+
+
 class DecoderRunner:
     """decoder.onnx with its KV cache held in reused buffers (batch 1).
 
@@ -104,6 +112,9 @@ class DecoderRunner:
             self._device = _DeviceArenas(2 * self.n_layers, per, self.kv_device, self.device_id)
         else:
             self._arena = np.zeros((2, 2 * self.n_layers, per), dtype=np.float32)
+            # np.zeros maps untouched pages: write them now, or the first decode call of a 7B model
+            # pays ~100 ms of page faults writing its presents
+            self._arena.fill(0.0)
         self._mask = np.ones((1, positions), dtype=np.int64)
         self._positions = np.zeros(3 * positions, dtype=np.int64)
         self.capacity = positions
@@ -113,6 +124,20 @@ class DecoderRunner:
         """Forget the cached positions (the next `run` is a prefill)."""
         self.length = 0
         self._side = 0
+
+    def snapshot(self) -> PrefixKV | None:
+        """A copy of the cached positions, for `restore` (None for device-resident arenas)."""
+        if self.resident:
+            return None
+        n = self.kv_heads * self.length * self.head_dim
+        return PrefixKV(self.length, self._arena[self._side, :, :n].copy())
+
+    def restore(self, prefix: PrefixKV) -> None:
+        """Start from `prefix`'s cached positions (instead of an empty cache)."""
+        if prefix.length > self.capacity:
+            raise ValueError(f"a {prefix.length}-position prefix exceeds the KV capacity {self.capacity}")
+        self._arena[0, :, :prefix.kv.shape[1]] = prefix.kv
+        self._side, self.length = 0, prefix.length
 
     def _kv(self, side: int, tensor: int, length: int) -> np.ndarray:
         return self._arena[side, tensor, :self.kv_heads * length * self.head_dim].reshape(
@@ -238,13 +263,14 @@ LogitsHook = Callable[[np.ndarray, np.ndarray], np.ndarray]
 def generate(decoder: DecoderRunner, embed: EmbedRunner, logits_for: LogitsHook, grammar: OutputGrammar,
              prompt_embeds: np.ndarray, prompt_positions: np.ndarray, rope_delta: int, *,
              forced_runs: bool = True, sampling: Sampling | None = None, max_new_tokens: int = 128,
-             ) -> GenerationResult:
+             prefix: PrefixKV | None = None) -> GenerationResult:
     """Constrained decoding of one output after a prompt.
 
     `prompt_embeds` float32 [1, L, hidden] (image features already scattered in), `prompt_positions`
     int64 [3, L] and `rope_delta` from `edge.inference.preprocess.rope_position_ids`.
     `logits_for(hidden, ids)` returns the logits of the token ids `ids` (the masking hook: only allowed
-    rows are computed).
+    rows are computed). `prefix`: the KV of the prompt's first `prefix.length` positions, computed
+    before (the fixed head every prompt shares): the prefill then feeds only the positions after it.
     """
     sampling = sampling or Sampling()
     rng = None if sampling.greedy else np.random.default_rng(sampling.seed)
@@ -263,15 +289,17 @@ def generate(decoder: DecoderRunner, embed: EmbedRunner, logits_for: LogitsHook,
     decoder.reset()
     decoder.ensure_capacity(total + max_new_tokens)
     embed.ensure_capacity(total + max_new_tokens)
+    h = 0
+    if prefix is not None:
+        decoder.restore(prefix)
+        h = prefix.length
+    feed = np.empty((1, total - h, prompt_embeds.shape[2]), dtype=np.float32)
+    feed[:, :L - h] = prompt_embeds[:, h:]
     if opening:
-        feed = np.empty((1, total, prompt_embeds.shape[2]), dtype=np.float32)
-        feed[:, :L] = prompt_embeds
-        feed[:, L:] = embed.run(opening)
-    else:
-        feed = np.ascontiguousarray(prompt_embeds, dtype=np.float32)
-    positions = decoder.positions_buffer(total)
-    positions[:, 0, :L] = prompt_positions
-    positions[:, 0, L:] = np.arange(L, total) + rope_delta
+        feed[:, L - h:] = embed.run(opening)
+    positions = decoder.positions_buffer(total - h)
+    positions[:, 0, :L - h] = prompt_positions[:, h:]
+    positions[:, 0, L - h:] = np.arange(L, total) + rope_delta
     t0 = time.perf_counter()
     hidden = decoder.run(feed, positions)
     t1 = time.perf_counter()

@@ -34,6 +34,7 @@ from edge.inference.generate import (
     DecoderRunner,
     EmbedRunner,
     GenerationResult,
+    PrefixKV,
     Sampling,
     generate,
     kv_device,
@@ -50,6 +51,8 @@ from edge.inference.providers import (
     parse_providers,
     with_tensorrt_options,
 )
+from edge.inference.threads import AUTO as AUTO_THREADS
+from edge.inference.threads import auto_threads
 from edge.inference.tokenizer import BundleTokenizer
 
 ACTION_SOURCES = ("model", "geometry", "check")
@@ -226,9 +229,12 @@ class Runtime:
     """A loaded bundle, ready to decide. Build with `Runtime.load(bundle_dir, ...)`; not thread-safe
     (one decision at a time: the KV buffers are reused)."""
 
-    def __init__(self, bundle: Bundle, sessions: dict[str, Any], *, forced_runs: bool = True):
+    def __init__(self, bundle: Bundle, sessions: dict[str, Any], *, forced_runs: bool = True,
+                 prompt_cache: bool = True):
         self.bundle = bundle
         self.forced_runs = forced_runs
+        self.prompt_cache = prompt_cache  # reuse the prompt head's KV (`_prompt_head`)
+        self._head_cache: tuple[np.ndarray, PrefixKV] | None = None
         self._vision, self._embed_session, self._decoder_session = (
             sessions["vision"], sessions["embed"], sessions["decoder"])
         self.tokenizer = BundleTokenizer.from_file(bundle.tokenizer_path)
@@ -260,14 +266,17 @@ class Runtime:
     @classmethod
     def load(cls, bundle_dir: str | Path, *, threads: int | None = None, inter_threads: int | None = 1,
              providers: Sequence[str | tuple[str, Mapping[str, Any]]] | None = None, verify: bool = True,
-             forced_runs: bool = True, spin: bool = True) -> Runtime:
+             forced_runs: bool = True, spin: bool = True, prompt_cache: bool = True) -> Runtime:
         """Open and verify a bundle (BundleError names the file at fault) and create its ORT sessions.
 
-        `threads`: intra-op threads per session (None = onnxruntime's default); `providers`: `--providers`
+        `threads`: intra-op threads per session (0 = auto, `edge.inference.threads`: 1 for small
+        decoders, the physical cores for large ones; None = onnxruntime's default); `providers`: `--providers`
         text, a list of entries, or (name, options) pairs (None = CPU; see `edge.inference.providers`:
         no silent CPU fallback, the bundle's target checked); `forced_runs`: append forced tokens in
         one decoder call (on by default; off = one call per token, for comparison); `spin`: let idle
-        ORT threads busy-wait (see `session_options`); `verify`: check every sha256.
+        ORT threads busy-wait (see `session_options`); `verify`: check every sha256; `prompt_cache`:
+        compute the prompt's fixed head (system prompt through `<|vision_start|>`) once and start every
+        decision after it (off = the whole prompt each time, for comparison).
         """
         import onnxruntime as ort
 
@@ -275,6 +284,9 @@ class Runtime:
         check_available(specs, ort.get_available_providers())
         bundle = Bundle.load(bundle_dir, verify_hashes=verify)
         check_target(bundle.manifest, specs)
+        threads_why = "given" if threads is not None else "onnxruntime's default"
+        if threads == AUTO_THREADS:
+            threads, threads_why = auto_threads(bundle.path)
         sessions, placement = {}, {}
         for key, path in (("vision", bundle.vision_path), ("embed", bundle.embed_path),
                           ("decoder", bundle.decoder_path)):
@@ -287,9 +299,11 @@ class Runtime:
             except Exception as exc:  # ORT raises its own exception types; name the file
                 raise ValueError(f"{path}: onnxruntime cannot load it ({exc}); rebuild the bundle") from exc
             placement[key] = placed.nodes
-        rt = cls(bundle, sessions, forced_runs=forced_runs)
+        rt = cls(bundle, sessions, forced_runs=forced_runs, prompt_cache=prompt_cache)
         rt._placement = placement
-        log_fields(logging.INFO, "providers", **provider_fields(rt.providers_in_use))
+        rt.threads, rt.threads_why = threads, threads_why
+        log_fields(logging.INFO, "providers", threads=threads, threads_why=threads_why,
+                   **provider_fields(rt.providers_in_use))
         level, advice = weight_format_advice(bundle.manifest, cpu.detect())
         rt.format_advice = (level, advice)
         if level != "ok":
@@ -358,10 +372,40 @@ class Runtime:
         t2 = time.perf_counter()
         embeds = np.array(self._embed.run(ids), copy=True)  # the embed buffer is reused below
         embeds[0, ids == pad_id] = features
+        prefix = self._prompt_head(ids, embeds, positions)
         result = generate(self._decoder, self._embed, self._head, grammar, embeds, positions, delta,
                           forced_runs=self.forced_runs if forced_runs is None else forced_runs,
-                          sampling=sampling or Sampling(), max_new_tokens=MAX_NEW_TOKENS)
+                          sampling=sampling or Sampling(), max_new_tokens=MAX_NEW_TOKENS, prefix=prefix)
         return Generated(result, ids, prompt_ms=(t1 - t0) * 1e3, vision_ms=(t2 - t1) * 1e3)
+
+    def _prompt_head(self, ids: np.ndarray, embeds: np.ndarray, positions: np.ndarray) -> PrefixKV | None:
+        """The KV of the prompt's fixed head (system prompt through `<|vision_start|>`: the same for
+        every instruction and frame), computed on first use and reused by every later decision.
+
+        The prefill is always two decoder calls, the head and then the rest, so a decision is the
+        same with the cache as without (`prompt_cache=False` recomputes the head each time): int8's
+        activation scale is per call, and one call over both would quantize the image rows by the
+        head's (often far larger) activations. Measured on the reference model's int8 bundle (60
+        eval episodes vs its fp32 bundle): 22/60 identical token sequences split, 15/60 in one call."""
+        if self._decoder.resident:  # device arenas: one prefill call (no host copy to restore from)
+            return None
+        first_pad = int(np.argmax(ids == self.bundle.prompt.token_ids["image_pad"]))
+        head = ids[:first_pad]
+        cached = self._head_cache
+        if self.prompt_cache and cached is not None and np.array_equal(cached[0], head):
+            return cached[1]
+        if first_pad == 0:
+            return None
+        self._decoder.reset()
+        self._decoder.ensure_capacity(len(ids) + MAX_NEW_TOKENS)
+        feed = np.ascontiguousarray(embeds[:, :first_pad])
+        head_positions = self._decoder.positions_buffer(first_pad)
+        head_positions[:] = positions[:, None, :first_pad]
+        self._decoder.run(feed, head_positions)
+        snapshot = self._decoder.snapshot()
+        if self.prompt_cache:
+            self._head_cache = (head.copy(), snapshot) if snapshot is not None else None
+        return snapshot
 
     # ------------------------------------------------------------------ the decision
     def decide(self, frame_bgr: np.ndarray, instruction: str, *, limits: ActionLimits | None = None,

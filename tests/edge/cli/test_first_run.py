@@ -166,9 +166,9 @@ def test_the_shipped_edge_toml_keeps_the_threads_default_the_help_states(tmp_pat
 
     shipped = load_config(Path(__file__).resolve().parents[3] / "systemd" / "edge.toml",
                           default_path=tmp_path / "none.toml")
-    assert shipped.threads == EdgeConfig().threads == 1
+    assert shipped.threads == EdgeConfig().threads == 0  # auto (edge.inference.threads)
     threads = next(p for p in main.commands["run"].params if p.name == "threads")
-    assert "[default: 1]" in threads.help
+    assert "[default: 0]" in threads.help and "auto" in threads.help
 
 
 # ---------------------------------------------------------------------------------------------- mount

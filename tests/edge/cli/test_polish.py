@@ -115,7 +115,7 @@ def test_run_and_infer_take_the_same_threads_default():
     from edge.daemon.config import EdgeConfig
 
     infer_threads = next(p for p in main.commands["infer"].params if p.name == "threads")
-    assert infer_threads.default == EdgeConfig().threads == 1
+    assert infer_threads.default == EdgeConfig().threads == 0  # auto (edge.inference.threads)
     run_threads = next(p for p in main.commands["run"].params if p.name == "threads")
     assert infer_threads.help in run_threads.help  # one rule, one reason
 

@@ -334,7 +334,7 @@ def test_providers_are_checked(tiny_bundle_fp32):
     with pytest.raises(ValueError, match="NoSuchExecutionProvider"):
         Runtime.load(tiny_bundle_fp32, threads=1, providers=["NoSuchExecutionProvider"])
     with pytest.raises(ValueError, match="threads"):
-        Runtime.load(tiny_bundle_fp32, threads=0)
+        Runtime.load(tiny_bundle_fp32, threads=-1)  # 0 is auto (test_threads.py); below it is refused
 
 
 def test_thread_and_spin_options_do_not_change_the_output(rt, tiny_bundle_fp32):
