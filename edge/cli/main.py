@@ -51,3 +51,8 @@ main.add_command(eval_command)
 from edge.cli.doctor import doctor  # noqa: E402 - registered after main exists
 
 main.add_command(doctor)
+
+from edge.cli.record import COMMANDS as _record_commands  # noqa: E402 - registered after main exists
+
+for _command in _record_commands:
+    main.add_command(_command)
