@@ -5,6 +5,7 @@ Nothing heavy is imported at module level: `eyevla-edge --help` stays fast.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import click
@@ -81,4 +82,114 @@ def replay(recordings: tuple[str, ...], bundle: str, compare: str | None, report
                                    f"--min-same-action {100 * min_same_action:.1f} %")
 
 
-COMMANDS = [replay]
+
+def _recorded_looks(recordings: tuple[str, ...]) -> list[Any]:
+    """Every look of the recordings named (files or directories), in file order."""
+    _need_extra()
+    from edge.daemon.record_format import read_recording, recordings_in
+
+    files = recordings_in(recordings)
+    if not files:
+        raise click.ClickException(f"no .mcap recordings in {', '.join(recordings)}")
+    return [look for path in files for look in read_recording(path).looks()]
+
+
+def _label_text(label: Any) -> str:
+    if label is None:
+        return "unlabelled"
+    box = label.to_dict()["box"]
+    return label.verdict + ("" if box is None else f" {box}")
+
+
+def _write_preview(directory: str, look: Any) -> str:
+    import cv2
+
+    img = look.before_bgr()
+    if look.bbox:
+        x1, y1, x2, y2 = (round(v) for v in look.bbox)
+        cv2.rectangle(img, (x1, y1), (x2, y2), (40, 40, 230), 2)
+    cv2.putText(img, look.instruction[:60], (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 2,
+                cv2.LINE_AA)
+    out = Path(directory) / f"{look.look_id}.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), img)
+    return str(out)
+
+
+@click.command("label")
+@RECORDINGS
+@click.option("--look", "look_id", help="The look to label (its look_id), with --confirm, --box or --reject.")
+@click.option("--confirm", is_flag=True, help="The model's box is the target.")
+@click.option("--box", help="The right box: x1,y1,x2,y2 in the before frame's pixels (a correction).")
+@click.option("--reject", is_flag=True, help="No usable target in this look (kept out of any dataset).")
+@click.option("--list", "list_only", is_flag=True, help="List the looks and their labels; change nothing.")
+@click.option("--all", "walk_all", is_flag=True, help="Walk the labelled looks too (default: unlabelled).")
+@click.option("--preview", type=click.Path(file_okay=False),
+              help="While walking, write each look's before frame with the model's box to DIR/<look_id>.png.")
+def label(recordings: tuple[str, ...], look_id: str | None, confirm: bool, box: str | None, reject: bool,
+          list_only: bool, walk_all: bool, preview: str | None) -> None:
+    """Confirm, correct or reject the model's box of recorded looks (labels.jsonl beside the recording,
+    read by `eyevla-edge dataset`). With --look ID and one of --confirm/--box/--reject, one label;
+    with --list, a table; else it walks the unlabelled looks and asks for each."""
+    from edge.daemon.labels import LabelError, append_label, check_label, parse_box, read_labels
+
+    looks = _recorded_looks(recordings)
+    labels: dict[str, Any] = {}
+    for directory in {look.path.parent for look in looks}:
+        labels.update(read_labels(directory))
+
+    def store(look: Any, verdict: str, box_value: Any) -> None:
+        new = check_label(look.look_id, box_value, verdict, look.data["frame_size"], look.bbox, source="cli")
+        append_label(look.path.parent, new)
+        labels[look.look_id] = new
+        click.echo(f"{look.look_id}: {_label_text(new)}")
+
+    chosen = [flag for flag, on in (("--confirm", confirm), ("--box", box is not None), ("--reject", reject))
+              if on]
+    try:
+        if list_only:
+            for look in looks:
+                click.echo(f"{look.look_id}  {look.instruction!r}  model box {look.bbox}  "
+                           f"{_label_text(labels.get(look.look_id))}")
+            return
+        if look_id is not None or chosen:
+            if look_id is None or len(chosen) != 1:
+                raise click.UsageError("give --look ID and exactly one of --confirm, --box X1,Y1,X2,Y2, "
+                                       "--reject")
+            found = [look for look in looks if look.look_id == look_id]
+            if not found:
+                raise click.ClickException(f"look {look_id} is not in {', '.join(recordings)} "
+                                           f"(`eyevla-edge label {recordings[0]} --list` lists them)")
+            verdict = {"--confirm": "confirmed", "--box": "corrected", "--reject": "rejected"}[chosen[0]]
+            store(found[0], verdict, parse_box(box) if box is not None else None)
+            return
+        todo = [look for look in looks if walk_all or look.look_id not in labels]
+        click.echo(f"{len(todo)} look(s) to label of {len(looks)}; c = confirm the model's box, "
+                   f"r = reject, x1,y1,x2,y2 = the right box, s = skip, q = quit")
+        for i, look in enumerate(todo, 1):
+            w, h = look.data["frame_size"]
+            click.echo(f"[{i}/{len(todo)}] {look.look_id}  {look.instruction!r}  model box {look.bbox} "
+                       f"({w}x{h})  now {_label_text(labels.get(look.look_id))}")
+            if preview:
+                click.echo(f"  preview: {_write_preview(preview, look)}")
+            while True:
+                answer = click.prompt("  label", default="s", show_default=True).strip().lower()
+                try:
+                    if answer in ("q", "quit"):
+                        return
+                    if answer in ("s", "skip", ""):
+                        break
+                    if answer in ("c", "confirm"):
+                        store(look, "confirmed", None)
+                    elif answer in ("r", "reject"):
+                        store(look, "rejected", None)
+                    else:
+                        store(look, "corrected", parse_box(answer))
+                    break
+                except LabelError as exc:
+                    click.echo(f"  {exc.message}; {exc.fix}")
+    except LabelError as exc:
+        raise click.ClickException(f"{exc.message}; {exc.fix}") from None
+
+
+COMMANDS = [replay, label]

@@ -6,6 +6,7 @@
     POST /v1/home        {axes: ["pan", ...]}  (reopens a lost link first)
     POST /v1/move        {pan_deg, tilt_deg, zoom_units, relative=false, clamp=false}
     POST /v1/stop        stop now; aborts the current request
+    POST /v1/label       {look_id, box: [x1, y1, x2, y2] | null, verdict}  a recorded look's label
     GET  /healthz        200 while the service loop runs (no token needed)
     GET  /metrics        Prometheus text (no token needed)
 
@@ -44,7 +45,8 @@ OPEN_PATHS = frozenset({"/healthz", "/metrics"})
 BODY_EXAMPLES = {"/v1/look": '{"instruction": "What is the brand of the pen?"}',
                  "/v1/move": '{"pan_deg": 10, "tilt_deg": 0, "zoom_units": 0, "clamp": true}',
                  "/v1/home": '{"axes": ["pan", "tilt"]}, or no body at all',
-                 "/v1/stop": "{}, or no body at all"}
+                 "/v1/stop": "{}, or no body at all",
+                 "/v1/label": '{"look_id": "…", "box": null, "verdict": "confirmed"}'}
 FAULTS = ("alarm", "disconnect")
 _DRAIN_LIMIT_BYTES = 4 * 1024 * 1024  # read and drop an oversized body up to this, so the client sees 413
 
@@ -169,6 +171,8 @@ class Api:
         if route == ("POST", "/v1/stop"):
             _fields(body, set(), "stop")
             return _json(200, svc.stop_motion())
+        if route == ("POST", "/v1/label"):
+            return _json(200, self.label(body))
         if route == ("POST", "/v1/debug/fault") and self.config.debug_faults:
             _fields(body, {"fault"}, "fault")
             return _json(200, svc.arm_fault(_choice(body, "fault", FAULTS, "alarm")))
@@ -181,6 +185,16 @@ class Api:
                            fix=f"use {', '.join(allowed)}")
         raise ApiError(f"no such endpoint: {path}", code="not_found", http_status=404,
                        fix="see GET /v1/status, POST /v1/look, GET /healthz")
+
+    def label(self, body: dict[str, Any]) -> dict[str, Any]:
+        """A person's verdict on a recorded look (edge.daemon.labels), stored beside the recording.
+        Not a queued job: it touches neither the mount nor the model."""
+        _fields(body, {"look_id", "box", "verdict"}, "label")
+        recorder = getattr(self.service, "recorder", None)
+        if recorder is None:
+            raise ApiError("this daemon is not recording, so it has no looks to label", code="not_recording",
+                           http_status=409, fix="start it with --record DIR (record = in edge.toml)")
+        return recorder.label(body.get("look_id"), body.get("box"), body.get("verdict"))
 
     def _health(self) -> tuple[int, str, bytes, dict[str, str]]:
         """200 only while the service loop runs AND the mount is connected; `loop_ok` tells a liveness
@@ -215,7 +229,7 @@ class Api:
 
 ROUTES = [("GET", "/healthz"), ("GET", "/metrics"), ("GET", "/v1/status"), ("GET", "/v1/frame.jpg"),
           ("POST", "/v1/look"), ("POST", "/v1/move"), ("POST", "/v1/home"), ("POST", "/v1/stop"),
-          ("POST", "/v1/debug/fault")]
+          ("POST", "/v1/label"), ("POST", "/v1/debug/fault")]
 
 
 def _fallback_fix(status: int) -> str:

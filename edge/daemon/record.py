@@ -24,11 +24,13 @@ import queue
 import shutil
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from edge.daemon.labels import LabelError, append_label, check_label
 from edge.daemon.logs import log_event
 from edge.daemon.record_format import (
     CHANNELS,
@@ -47,6 +49,7 @@ FILE_PREFIX = "eyevla-"
 SUMMARY_BASE_BYTES = 2048
 SUMMARY_PER_CHUNK_BYTES = 256
 MESSAGE_OVERHEAD_BYTES = 64  # record header, message index entry
+KNOWN_LOOKS = 100_000  # looks of this run that POST /v1/label can name (frame size and box each)
 
 
 @dataclass(frozen=True)
@@ -115,6 +118,8 @@ class Recorder:
         self._opened_at = 0.0
         self._chunks = 0
         self._channel_ids: dict[str, int] = {}
+        # look_id -> (frame width, height; the model's box) of the looks this run recorded
+        self._known: OrderedDict[str, tuple[tuple[int, int], Any]] = OrderedDict()
         self._schema_bytes = sum(len(json.dumps(s)) for s in SCHEMAS.values())
         self.written = 0
         self.dropped = 0
@@ -132,14 +137,39 @@ class Recorder:
         with self._lock:
             self._n_looks += 1
             look.look_id = f"{self._session}-{self._n_looks:05d}"
+            height, width = look.before_bgr.shape[:2]
+            self._known[look.look_id] = ((int(width), int(height)), look.answer["decision"].get("bbox"))
+            while len(self._known) > KNOWN_LOOKS:
+                self._known.popitem(last=False)
         try:
             self._queue.put_nowait(look)
         except queue.Full:
+            self._forget(look.look_id)
             self.dropped += 1
             log_event("record_dropped", level="warning", look_id=look.look_id,
                       reason="the recorder is behind (disk too slow?)")
             return None
         return look.look_id
+
+    def _forget(self, look_id: str) -> None:
+        with self._lock:
+            self._known.pop(look_id, None)
+
+    def label(self, look_id: Any, box: Any, verdict: Any) -> dict[str, Any]:
+        """`POST /v1/label`: a person's verdict on a look this run recorded, appended to DIR/labels.jsonl
+        (edge.daemon.labels). LabelError (400, or 404 for a look it does not know)."""
+        with self._lock:
+            known = self._known.get(look_id) if isinstance(look_id, str) else None
+        if known is None:
+            raise LabelError(f"look_id {look_id!r} is not a look this daemon recorded since it started "
+                             f"(or it was dropped)", code="unknown_look", http_status=404,
+                             fix=f"use the look_id a look answered; label a look of an earlier run with "
+                                 f"`eyevla-edge label {self.directory} --look ID`")
+        frame_size, model_box = known
+        label = check_label(look_id, box, verdict, frame_size, model_box, source="api")
+        path = append_label(self.directory, label)
+        log_event("labelled", look_id=look_id, verdict=label.verdict, box=label.to_dict()["box"])
+        return {"label": label.to_dict(), "file": str(path)}
 
     def status(self) -> dict[str, Any]:
         return {"dir": str(self.directory), "file": str(self._path) if self._path else None,
@@ -172,6 +202,7 @@ class Recorder:
             except Exception as exc:  # a full disk or a bad frame must not stop the daemon
                 self.last_error = f"{type(exc).__name__}: {exc}"
                 self.dropped += 1
+                self._forget(item.look_id)
                 log_event("record_failed", level="error", error=self.last_error)
                 self._close_file()
             finally:
@@ -222,6 +253,7 @@ class Recorder:
         need += need // 100  # zstd on incompressible PNG/JPEG adds a little
         if not self._make_room(need, look.look_id):
             self.dropped += 1
+            self._forget(look.look_id)
             return
         if self._writer is None:
             self._open_file()

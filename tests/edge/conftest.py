@@ -4,6 +4,7 @@ what is done with recordings (replay, dataset).
 - `daemon_recording`: a directory with one MCAP file of 3 looks that a daemon on the mock firmware
   (`sim://?fast=1`) and the virtual camera recorded with the reference bundle (the second look not
   executed). Read-only: copy it before writing labels beside it.
+- `recording_daemon`: a function (record_dir, **config) -> a started daemon recording there.
 """
 
 from __future__ import annotations
@@ -42,3 +43,9 @@ def daemon_recording(tmp_path_factory) -> Path:
     finally:
         daemon.stop()
     return out
+
+
+@pytest.fixture
+def recording_daemon():
+    pytest.importorskip("mcap", reason="the `record` extra")
+    return start_recording_daemon
