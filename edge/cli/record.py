@@ -192,4 +192,44 @@ def label(recordings: tuple[str, ...], look_id: str | None, confirm: bool, box: 
         raise click.ClickException(f"{exc.message}; {exc.fix}") from None
 
 
-COMMANDS = [replay, label]
+@click.command("dataset")
+@RECORDINGS
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Write images/, train.jsonl, samples.jsonl and dataset.json here.")
+@click.option("--include-unconfirmed", is_flag=True,
+              help="Keep unlabelled looks too, with the model's own box (label \"unconfirmed\").")
+@click.option("--bundle", help="Take the action vocabulary and the model input size from this bundle "
+                               "[default: the 43-token vocabulary, each look's recorded input size].")
+def dataset(recordings: tuple[str, ...], out_dir: str, include_unconfirmed: bool, bundle: str | None) -> None:
+    """Turn recorded looks with a confirmed or corrected box (`eyevla-edge label`, POST /v1/label) into
+    fine-tuning samples: the model input image, the instruction and EyeVLA's answer (the box, then the
+    action tokens the camera geometry takes from it). Layout and an example: docs/recordings.md."""
+    _need_extra()
+    from edge.actions import DEFAULT_VOCABULARY
+    from edge.daemon.record_format import recordings_in
+    from edge.eval.dataset import build_dataset
+
+    if not recordings_in(recordings):
+        raise click.ClickException(f"no .mcap recordings in {', '.join(recordings)}")
+    vocabulary, size = DEFAULT_VOCABULARY, None
+    if bundle:
+        from edge.inference.bundle import Bundle, BundleError
+        from edge.inference.reference import ReferenceBundleMissing, resolve_bundle
+
+        try:
+            b = Bundle.load(resolve_bundle(bundle), verify_hashes=False)
+            vocabulary, size = b.vocabulary(), (b.preprocess.width, b.preprocess.height)
+        except (BundleError, ReferenceBundleMissing, OSError) as exc:
+            raise click.ClickException(f"bundle {bundle}: {exc}") from None
+    result = build_dataset(recordings, out_dir, include_unconfirmed=include_unconfirmed, input_size=size,
+                           vocabulary=vocabulary)
+    s = result.summary()
+    click.echo(f"{s['samples']} sample(s) of {s['looks']} look(s) in {out_dir} "
+               f"({', '.join(f'{k} {v}' for k, v in s['by_label'].items()) or 'none'})")
+    for reason, n in s["excluded"].items():
+        click.echo(f"  kept out: {n} {reason}")
+    if not result.samples:
+        click.echo("  no sample: label looks first (eyevla-edge label REC), or pass --include-unconfirmed")
+
+
+COMMANDS = [replay, label, dataset]
