@@ -32,6 +32,7 @@ class Daemon:
     camera: Any
     notifier: Any
     recorder: Any = None  # `--record`: edge.daemon.record.Recorder
+    live: Any = None  # `--live`: edge.daemon.live.LivePublisher
 
     def stop(self) -> None:
         """Abort/park/close through the service (requests still arriving get 503 "shutting down" and
@@ -40,6 +41,8 @@ class Daemon:
         self.server.stop()
         if self.recorder is not None:  # after the last look: its file gets its summary and footer
             self.recorder.close()
+        if self.live is not None:  # before the camera: it reads /camera/live's frames
+            self.live.close()
         self.camera.close()
         self.notifier.close()
 
@@ -128,6 +131,14 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
             raise click.ClickException(str(exc)) from None
         except OSError as exc:
             raise click.ClickException(f"--record {config.record}: {exc}") from None
+    live = None
+    if config.live:  # before the mount: a missing SDK or a port in use fails at once, not after homing
+        try:
+            live = open_live(config, runtime)
+        except click.ClickException:
+            if recorder is not None:
+                recorder.close()
+            raise
     limits = camera_model = None
     if config.calibration:
         from edge.calibration.file import CalibrationFileError, load_calibration
@@ -152,6 +163,7 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
                           fault_injector=_inject_sim_fault if config.debug_faults else None)
         service_box.append(service)
         service.recorder = recorder
+        service.live = live
         service.open_mount()
         notifier.status("opening the camera")
         is_sim = str(config.camera).startswith("sim:")
@@ -164,18 +176,40 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
             # show the wrong view (a background reader may hold a frame up to one period old).
             return camera.read_fresh().image
 
+        if live is not None:  # /camera/live: the newest frame, never one the look waits for
+            live.frame_source = camera.read_latest
         service.start(home=config.home_on_start, warm=warm)
         server = ApiServer(service, config)
         server.start()
     except (MountError, ServiceError, CameraError, ValueError, OSError) as exc:
-        if service_box:
-            service_box[0].shutdown(park=False)
-        if camera is not None:
-            camera.close()
-        if recorder is not None:
-            recorder.close()
+        _close_all(service_box, camera, recorder, live)
         raise click.ClickException(f"start-up failed: {exc}") from None
-    return Daemon(config, service, server, camera, notifier, recorder)
+    return Daemon(config, service, server, camera, notifier, recorder, live)
+
+
+def _close_all(service_box: list[Any], camera: Any, recorder: Any, live: Any) -> None:
+    """What a failed start-up had opened, closed in reverse."""
+    if service_box:
+        service_box[0].shutdown(park=False)
+    if live is not None:
+        live.close()
+    if camera is not None:
+        camera.close()
+    if recorder is not None:
+        recorder.close()
+
+
+def open_live(config: Any, runtime: Any) -> Any:
+    """`--live`: the Foxglove WebSocket publisher (edge.daemon.live). ClickException in one line for a
+    missing SDK (naming the extra) or an address it cannot bind."""
+    from edge.daemon.live import open_live_publisher
+
+    try:
+        return open_live_publisher(config, runtime)
+    except ImportError as exc:  # one line: which extra to install
+        raise click.ClickException(str(exc)) from None
+    except (OSError, RuntimeError) as exc:
+        raise click.ClickException(f"--live {config.live}: {exc}") from None
 
 
 def _config_from(config_path: str | None, options: dict[str, Any]) -> Any:
@@ -250,6 +284,13 @@ class _Numbers(click.ParamType):
 @click.option("--record-file-s", type=float, help="One recording file's age, seconds  [default: 3600]")
 @click.option("--record-min-free-bytes", type=int,
               help="Recording pauses while the disk has less free  [default: 1 GiB]")
+@click.option("--live", metavar="HOST:PORT",
+              help="Publish the looks and the latest frame live over the Foxglove WebSocket protocol (the "
+                   "`record` extra); beyond localhost only with --live-allow-remote  [default: off]")
+@click.option("--live-frame-hz", type=float, help="/camera/live: the latest frame at most this often, 0 = "
+                                                  "none  [default: 2]")
+@click.option("--live-allow-remote/--no-live-allow-remote", default=None,
+              help="Allow --live beyond localhost (the protocol has no authentication)  [default: no]")
 @click.option("--wait-for-port", "wait_for_port_s", type=click.FloatRange(min=0), default=0.0,
               show_default=True, help="Wait up to this many seconds for a device --port to appear (a "
                                       "mount powered after boot); 0 fails at once.")

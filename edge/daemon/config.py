@@ -86,6 +86,18 @@ def parse_listen(text: str) -> Listen:
     return Listen(host=host, port=port)
 
 
+def parse_live(text: str) -> Listen:
+    """`run --live`'s `HOST:PORT` (`:PORT` = 127.0.0.1) -> Listen; ValueError otherwise (no Unix socket:
+    Foxglove and Lichtblick connect over TCP only)."""
+    if text.strip().startswith("unix:"):
+        raise ValueError(f"live {text!r}: the Foxglove WebSocket server listens on TCP only; give "
+                         f"HOST:PORT, e.g. 127.0.0.1:8766")
+    try:
+        return parse_listen(text)
+    except ValueError as exc:
+        raise ValueError(str(exc).replace("listen ", "live ", 1).replace(" or unix:PATH", "")) from None
+
+
 @dataclass(frozen=True)
 class EdgeConfig:
     """All settings of `eyevla-edge run`. Units are in the names: seconds, milliseconds, bytes."""
@@ -126,10 +138,18 @@ class EdgeConfig:
     record_file_bytes: int = 256 << 20       # one file, then the next
     record_file_s: float = 3600.0            # one file's age, then the next
     record_min_free_bytes: int = 1 << 30     # recording pauses while the disk's free space is below
+    # `run --live HOST:PORT`: the recording's channels live over the Foxglove WebSocket protocol
+    # (edge.daemon.live; None = off). The protocol has no authentication: beyond localhost only with
+    # live_allow_remote = true.
+    live: str | None = None
+    live_frame_hz: float = 2.0               # /camera/live: the latest frame at most this often (0 = none)
+    live_allow_remote: bool = False          # must be true to publish live beyond localhost
 
     def __post_init__(self) -> None:
         try:
             parse_listen(self.listen)
+            if self.live is not None:
+                parse_live(self.live)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
 
@@ -145,10 +165,31 @@ class EdgeConfig:
                               f"allow_remote = true (and a token) if other machines must reach the API")
         if self.allow_remote and not listen.is_loopback and not self.token:
             raise ConfigError(f"{source}: listen = {self.listen!r} with allow_remote needs a token")
+        self._check_live(source, listen)
         if self.debug_faults and not (self.port or "").startswith("sim://"):
             raise ConfigError(f"{source}: debug_faults = true is only allowed with port = 'sim://...' "
                               f"(got port = {self.port!r})")
         return self
+
+    @property
+    def live_address(self) -> Listen | None:
+        """Where `run --live` publishes (None: off)."""
+        return None if self.live is None else parse_live(self.live)
+
+    def _check_live(self, source: str, listen: Listen) -> None:
+        live = self.live_address
+        if live is None:
+            return
+        if not live.is_loopback and not self.live_allow_remote:
+            raise ConfigError(
+                f"{source}: live = {self.live!r} is beyond localhost, and the Foxglove WebSocket protocol "
+                f"has no authentication (whoever reaches the port sees every frame and decision; the API's "
+                f"token does not cover it); set live_allow_remote = true to publish to other machines, or "
+                f"keep live on 127.0.0.1 and tunnel to it (ssh -L {live.port}:127.0.0.1:{live.port} DEVICE)")
+        if (not listen.is_unix and live.port and live.port == listen.port
+                and (live.host == listen.host or "0.0.0.0" in (live.host, listen.host))):
+            raise ConfigError(f"{source}: live = {self.live!r} and listen = {self.listen!r} are the same "
+                              f"port; give live another one, e.g. {live.host}:{live.port + 1}")
 
     def soft_limits(self, base: Any = None) -> Any:
         """`base` (a firmware_bridge SoftLimits, or the defaults) with this config's axis overrides."""
@@ -177,6 +218,7 @@ _NON_NEGATIVE = {"settle_ms", "threads"}  # threads = 0: auto
 
 _POSITIVE |= {"record_max_bytes", "record_file_bytes", "record_file_s"}  # the recorder's caps
 _NON_NEGATIVE |= {"record_min_free_bytes"}
+LIVE_FRAME_HZ_MAX = 30.0  # /camera/live: a frame more often than this is a video stream, not a view
 
 
 def _coerce(key: str, value: Any, where: str) -> Any:
@@ -237,6 +279,13 @@ def _coerce(key: str, value: Any, where: str) -> Any:
             parse_listen(value)
         except ValueError as exc:
             raise ConfigError(f"{where}: {exc}") from None
+    if key == "live":
+        try:
+            parse_live(value)
+        except ValueError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+    if key == "live_frame_hz" and not 0 <= value <= LIVE_FRAME_HZ_MAX:
+        raise bad(f"a rate from 0 (no live frames) to {LIVE_FRAME_HZ_MAX:g} frames a second")
     return value
 
 

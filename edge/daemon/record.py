@@ -32,16 +32,7 @@ from typing import Any
 
 from edge.daemon.labels import LabelError, append_label, check_label
 from edge.daemon.logs import log_event
-from edge.daemon.record_format import (
-    CHANNELS,
-    RECORD_EXTRA_HINT,
-    SCHEMAS,
-    box_annotations,
-    compressed_image,
-    frame_transform,
-    limits_to_json,
-    log_line,
-)
+from edge.daemon.record_format import CHANNELS, RECORD_EXTRA_HINT, SCHEMAS, look_messages, schema_data
 
 FILE_PREFIX = "eyevla-"
 # Bytes a file's summary section takes beyond its schemas: statistics, offsets, footer, and per chunk
@@ -74,6 +65,14 @@ class LookToRecord:
     after_ns: int | None
     camera_model: Any
     look_id: str = ""
+
+
+def wait_drained(q: queue.Queue[Any], timeout_s: float) -> bool:
+    """Wait until a worker queue's every item is done (task_done); False if that took too long."""
+    end = time.monotonic() + timeout_s
+    while q.unfinished_tasks and time.monotonic() < end:
+        time.sleep(0.01)
+    return not q.unfinished_tasks
 
 
 def bundle_identity(runtime: Any) -> dict[str, Any]:
@@ -120,7 +119,7 @@ class Recorder:
         self._channel_ids: dict[str, int] = {}
         # look_id -> (frame width, height; the model's box) of the looks this run recorded
         self._known: OrderedDict[str, tuple[tuple[int, int], Any]] = OrderedDict()
-        self._schema_bytes = sum(len(json.dumps(s)) for s in SCHEMAS.values())
+        self._schema_bytes = sum(len(schema_data(name)) for name in SCHEMAS)
         self.written = 0
         self.dropped = 0
         self.paused: str | None = None
@@ -178,10 +177,7 @@ class Recorder:
 
     def wait_idle(self, timeout_s: float = 30.0) -> bool:
         """Wait until every submitted look is written (or dropped); False if that took too long."""
-        end = time.monotonic() + timeout_s
-        while self._queue.unfinished_tasks and time.monotonic() < end:
-            time.sleep(0.01)
-        return not self._queue.unfinished_tasks
+        return wait_drained(self._queue, timeout_s)
 
     def close(self) -> None:
         """Write what is queued, finish the open file (summary + footer), stop the thread."""
@@ -208,47 +204,8 @@ class Recorder:
             finally:
                 self._queue.task_done()
 
-    def _messages(self, look: LookToRecord) -> list[tuple[str, int, bytes]]:
-        import cv2
-
-        a = look.answer
-        t0 = look.before_ns
-        ok, png = cv2.imencode(".png", look.before_bgr)
-        if not ok:
-            raise ValueError("could not encode the before frame as PNG")
-        height, width = look.before_bgr.shape[:2]
-        decision = a["decision"]
-        cam = look.camera_model
-        data = {"look_id": look.look_id, "request_id": a.get("id"), "instruction": a["instruction"],
-                "decision": decision, "limits": limits_to_json(look.limits), "start_pose": a["start_pose"],
-                "final_pose": a.get("final_pose"), "executed": a.get("executed", False),
-                "move": a.get("move"),
-                "timings_ms": a.get("timings_ms", {}), "before_ns": t0, "after_ns": None,
-                "frame_size": [int(width), int(height)], "bundle": self.bundle,
-                "camera_model": cam.to_dict() if hasattr(cam, "to_dict") else None, "verdict": None}
-        out = [("/camera/before", t0, compressed_image(t0, png.tobytes(), "png")),
-               ("/camera/before/annotations", t0,
-                box_annotations(t0, decision.get("bbox"), a["instruction"])),
-               ("/mount/pose", t0, frame_transform(t0, a["start_pose"]))]
-        if look.after_bgr is not None and look.after_ns is not None:
-            ok, jpg = cv2.imencode(".jpg", look.after_bgr, [cv2.IMWRITE_JPEG_QUALITY, 90])
-            if not ok:
-                raise ValueError("could not encode the after frame as JPEG")
-            data["after_ns"] = look.after_ns
-            after = compressed_image(look.after_ns, jpg.tobytes(), "jpeg")
-            out.append(("/camera/after", look.after_ns, after))
-            out.append(("/mount/pose", look.after_ns, frame_transform(look.after_ns, a["final_pose"])))
-        act = decision.get("action") or {}
-        text = (f"look {look.look_id}: {a['instruction']!r} -> box {decision.get('bbox')}, action pan "
-                f"{act.get('pan_deg', 0):+.1f} tilt {act.get('tilt_deg', 0):+.1f} "
-                f"zoom {act.get('zoom_units', 0):+.0f}"
-                f"{'' if a.get('executed') else ' (not executed)'}")
-        out.append(("/eyevla/look", t0, data))
-        out.append(("/eyevla/log", t0, log_line(t0, text)))
-        return [(topic, t, json.dumps(msg, separators=(",", ":")).encode()) for topic, t, msg in out]
-
     def _write_look(self, look: LookToRecord) -> None:
-        messages = self._messages(look)
+        messages = look_messages(look, self.bundle)
         need = sum(len(m) + MESSAGE_OVERHEAD_BYTES for _, _, m in messages) + SUMMARY_PER_CHUNK_BYTES
         need += need // 100  # zstd on incompressible PNG/JPEG adds a little
         if not self._make_room(need, look.look_id):
@@ -335,8 +292,8 @@ class Recorder:
         # chunks end at every look (flush), never by size
         writer = Writer(self._stream, chunk_size=1 << 40, compression=compression)
         writer.start(profile="", library="eyevla-edge")
-        schema_ids = {name: writer.register_schema(name, "jsonschema", json.dumps(s).encode())
-                      for name, s in SCHEMAS.items()}
+        schema_ids = {name: writer.register_schema(name, "jsonschema", schema_data(name))
+                      for name in SCHEMAS}
         self._channel_ids = {topic: writer.register_channel(topic, "json", schema_ids[name])
                              for topic, name in CHANNELS.items()}
         writer.add_metadata("eyevla", {"session": self._session, "bundle": json.dumps(self.bundle),

@@ -17,6 +17,9 @@ Channels (log times in ns since the epoch, UTC):
     /eyevla/look                 eyevla.Look                instruction, decision, poses, timings, bundle
     /eyevla/log                  foxglove.Log               one readable line per look
 
+`run --live HOST:PORT` (edge.daemon.live) publishes the same messages, built by the same
+`look_messages`, over the Foxglove WebSocket protocol, plus /camera/live (the latest frame, JPEG).
+
 The `mcap` package (the `record` extra) is imported only inside functions: the device install without
 it still imports this module.
 """
@@ -26,6 +29,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -168,6 +172,74 @@ def frame_transform(ns: int, pose: dict[str, float]) -> dict[str, Any]:
 
 def log_line(ns: int, text: str) -> dict[str, Any]:
     return {"timestamp": stamp(ns), "level": 2, "message": text, "name": "eyevla-edge", "file": "", "line": 0}
+
+
+def schema_data(name: str) -> bytes:
+    """The bytes of schema `name` as a recording's schema record (and a live channel) carries them."""
+    return json.dumps(SCHEMAS[name]).encode()
+
+
+_ENCODE_LOCK = threading.Lock()  # the recorder and the live publisher encode a look once between them
+
+
+def look_messages(look: Any, bundle: dict[str, Any]) -> list[tuple[str, int, bytes]]:
+    """A look's messages as (topic, log time ns, JSON bytes), the one encoding `run --record` writes and
+    `run --live` publishes: the before frame as PNG, the after frame as JPEG (quality 90), the box, the
+    poses, the eyevla.Look decision and the log line.
+
+    `look` is an `edge.daemon.record.LookToRecord` (its answer, frames, limits, times and look_id). The
+    result is kept on it, so a recorder and a live publisher that both take the look encode it once."""
+    with _ENCODE_LOCK:
+        cached = getattr(look, "_encoded", None)
+        if cached is None or cached[0] != (look.look_id, bundle):
+            cached = ((look.look_id, dict(bundle)), _encode_look(look, bundle))
+            look._encoded = cached
+        return cached[1]
+
+
+def _encode_look(look: Any, bundle: dict[str, Any]) -> list[tuple[str, int, bytes]]:
+    import cv2
+
+    a = look.answer
+    t0 = look.before_ns
+    ok, png = cv2.imencode(".png", look.before_bgr)
+    if not ok:
+        raise ValueError("could not encode the before frame as PNG")
+    height, width = look.before_bgr.shape[:2]
+    decision = a["decision"]
+    cam = look.camera_model
+    data = {"look_id": look.look_id, "request_id": a.get("id"), "instruction": a["instruction"],
+            "decision": decision, "limits": limits_to_json(look.limits), "start_pose": a["start_pose"],
+            "final_pose": a.get("final_pose"), "executed": a.get("executed", False),
+            "move": a.get("move"),
+            "timings_ms": a.get("timings_ms", {}), "before_ns": t0, "after_ns": None,
+            "frame_size": [int(width), int(height)], "bundle": bundle,
+            "camera_model": cam.to_dict() if hasattr(cam, "to_dict") else None, "verdict": None}
+    out = [("/camera/before", t0, compressed_image(t0, png.tobytes(), "png")),
+           ("/camera/before/annotations", t0,
+            box_annotations(t0, decision.get("bbox"), a["instruction"])),
+           ("/mount/pose", t0, frame_transform(t0, a["start_pose"]))]
+    if look.after_bgr is not None and look.after_ns is not None:
+        ok, jpg = cv2.imencode(".jpg", look.after_bgr, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        if not ok:
+            raise ValueError("could not encode the after frame as JPEG")
+        data["after_ns"] = look.after_ns
+        after = compressed_image(look.after_ns, jpg.tobytes(), "jpeg")
+        out.append(("/camera/after", look.after_ns, after))
+        out.append(("/mount/pose", look.after_ns, frame_transform(look.after_ns, a["final_pose"])))
+    act = decision.get("action") or {}
+    text = (f"look {look.look_id}: {a['instruction']!r} -> box {decision.get('bbox')}, action pan "
+            f"{act.get('pan_deg', 0):+.1f} tilt {act.get('tilt_deg', 0):+.1f} "
+            f"zoom {act.get('zoom_units', 0):+.0f}"
+            f"{'' if a.get('executed') else ' (not executed)'}")
+    out.append(("/eyevla/look", t0, data))
+    out.append(("/eyevla/log", t0, log_line(t0, text)))
+    return [(topic, t, message_bytes(msg)) for topic, t, msg in out]
+
+
+def message_bytes(message: dict[str, Any]) -> bytes:
+    """A message's JSON bytes, as recordings and live channels carry them (compact separators)."""
+    return json.dumps(message, separators=(",", ":")).encode()
 
 
 def limits_to_json(limits: Any) -> dict[str, list[float | None] | None]:

@@ -179,10 +179,14 @@ class RequestHandlers:
         timings["total"] = ms_since(t_all)
         out["timings_ms"] = timings
         recorder = getattr(self, "recorder", None)  # `run --record`: edge.daemon.record.Recorder
-        if recorder is not None:  # queued only: the recorder's thread writes it
-            out["look_id"] = recorder.submit(LookToRecord(
-                out, frame, after if out["executed"] else None, limits, before_ns,
-                after_ns if out["executed"] else None, self.camera_model))
+        live = getattr(self, "live", None)  # `run --live`: edge.daemon.live.LivePublisher
+        if recorder is not None or live is not None:  # queued only: their own threads encode it
+            done = LookToRecord({**out}, frame, after if out["executed"] else None, limits, before_ns,
+                                after_ns if out["executed"] else None, self.camera_model)
+            if recorder is not None:
+                out["look_id"] = recorder.submit(done)
+            if live is not None:
+                live.submit(done)
         self.metrics.observe("eyevla_look_seconds", timings["total"] / 1000)
         log_event("look_done", id=job.id, instruction=p["instruction"], source=p["action_source"],
                   pan=action.pan_deg, tilt=action.tilt_deg, zoom=action.zoom_units,

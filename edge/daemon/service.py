@@ -305,6 +305,9 @@ class Service(RequestHandlers):
             out["mount"] = status.to_dict()
             out["limits"] = mount.limits.to_dict()
         out["providers"] = getattr(self.runtime, "providers_in_use", None)  # per graph (issue 16)
+        live = getattr(self, "live", None)  # `run --live`: viewers, published and dropped messages
+        if live is not None:
+            out["live"] = live.status()
         if getattr(self.runtime, "threads_why", None) is not None:
             out["threads"] = {"intra_op": self.runtime.threads, "why": self.runtime.threads_why}
         return out
