@@ -22,6 +22,16 @@ OK, WARN, FAIL = "ok", "warn", "fail"
 PACKAGE = "eyevla-edge"
 RUNTIME = ("numpy", "onnxruntime", "opencv-python-headless", "tokenizers", "pyserial", "pymodbus", "click")
 UNIT = "eyevla-edge.service"
+# Builds that install the same module under another distribution name: the GPU / OpenVINO wheels a
+# device installs in place of onnxruntime, the other OpenCV wheels. A vendor build outside the tested
+# range is a warning, not a failure (the unit's ExecStartPre runs these checks: a failure stops it).
+ALTERNATIVES = {
+    "onnxruntime": ("onnxruntime-gpu", "onnxruntime-openvino", "onnxruntime-directml", "onnxruntime-qnn"),
+    "opencv-python-headless": ("opencv-python", "opencv-contrib-python", "opencv-contrib-python-headless"),
+}
+# A module the distribution's packages provide without pip metadata (JetPack's system OpenCV, seen
+# through a --system-site-packages venv): its own version string stands in.
+MODULES = {"opencv-python-headless": "cv2"}
 
 
 @dataclass(frozen=True)
@@ -136,13 +146,20 @@ def check_dependencies(lock: Path | None) -> list[Check]:
     out = []
     for name in RUNTIME:
         key = _canonical(name)
-        try:
-            version = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
+        found = installed_as(name)
+        if found is None:
             out.append(Check(FAIL, name, "not installed", f"pip install -c constraints/device.txt {PACKAGE}"))
             continue
+        dist, version = found
         spec = ranges.get(key, "")
-        if spec and not _in_range(version, spec):
+        if dist != name:
+            # The lock pins the stock wheel; a vendor build is judged against the range only.
+            level = WARN if spec and not _in_range(version, spec) else OK
+            span = (f"outside the tested range {spec}" if level == WARN
+                    else f"in range {spec}" if spec else "installed")
+            out.append(Check(level, name, f"{version} as {dist} ({span})",
+                             f"run the tests on {dist} {version}, or install one in {spec}"))
+        elif spec and not _in_range(version, spec):
             out.append(Check(FAIL, name, f"{version} is outside the tested range {spec}",
                              f"pip install -c constraints/device.txt '{name}{spec}'"))
         elif key in pins and pins[key] != version:
@@ -155,6 +172,24 @@ def check_dependencies(lock: Path | None) -> list[Check]:
         out.append(Check(WARN, "lock", f"{lock} not found: versions checked against the ranges only",
                          "pass --lock constraints/device.txt from the source checkout"))
     return out
+
+
+def installed_as(name: str) -> tuple[str, str] | None:
+    """(distribution, version) that provides `name`'s module: `name` itself, one of its ALTERNATIVES,
+    or (MODULES) a system package seen only as an importable module; None when nothing does."""
+    for dist in (name, *ALTERNATIVES.get(name, ())):
+        try:
+            return dist, importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            continue
+    module = MODULES.get(name)
+    if module is not None:
+        try:
+            imported = importlib.import_module(module)
+        except ImportError:
+            return None
+        return f"{module} (system package)", str(getattr(imported, "__version__", "unknown"))
+    return None
 
 
 # ---------------------------------------------------------------------------- runtime and CPU

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 import shutil
@@ -93,3 +94,30 @@ def test_versions_are_judged_against_the_lock_and_the_ranges(tmp_path):
     assert found["click"].level == "ok"  # its pin is for another Python
     assert checks._in_range("1.0.0", ">=0.15,<2") and not checks._in_range("2.0.0", ">=0.15,<2")
     assert checks.read_lock(lock) == {"numpy": "0.0.1"}
+
+
+def test_a_vendor_build_in_place_of_the_stock_wheel_is_not_a_failure(monkeypatch):
+    """A Jetson swaps onnxruntime for NVIDIA's onnxruntime-gpu wheel and may use the system OpenCV:
+    the unit's ExecStartPre runs these checks, so either being called "not installed" stops the service."""
+    real = importlib.metadata.version
+    vendor = {"onnxruntime-gpu": "1.19.0"}
+
+    def version(dist):
+        if dist in vendor:
+            return vendor[dist]
+        if dist.startswith(("onnxruntime", "opencv")):
+            raise importlib.metadata.PackageNotFoundError(dist)
+        return real(dist)
+
+    monkeypatch.setattr(importlib.metadata, "version", version)
+    found = {c.name: c for c in checks.check_dependencies(None)}
+    assert found["onnxruntime"].level == "ok", found["onnxruntime"]
+    assert "as onnxruntime-gpu" in found["onnxruntime"].detail
+    assert found["opencv-python-headless"].level == "ok"  # cv2 imports: the system package
+    assert "cv2 (system package)" in found["opencv-python-headless"].detail
+    vendor["onnxruntime-gpu"] = "1.2.0"  # below the tested range: said, but the service still starts
+    found = {c.name: c for c in checks.check_dependencies(None)}
+    assert found["onnxruntime"].level == "warn" and "outside the tested range" in found["onnxruntime"].detail
+    del vendor["onnxruntime-gpu"]
+    found = {c.name: c for c in checks.check_dependencies(None)}
+    assert found["onnxruntime"].level == "fail" and found["onnxruntime"].detail == "not installed"
