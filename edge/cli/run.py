@@ -209,7 +209,8 @@ def open_live(config: Any, runtime: Any) -> Any:
     except ImportError as exc:  # one line: which extra to install
         raise click.ClickException(str(exc)) from None
     except (OSError, RuntimeError) as exc:
-        raise click.ClickException(f"--live {config.live}: {exc}") from None
+        raise click.ClickException(f"--live {config.live}: {exc}; is another daemon publishing there? Give "
+                                   f"live another port") from None
 
 
 def _config_from(config_path: str | None, options: dict[str, Any]) -> Any:

@@ -9,8 +9,10 @@ is encoded for channels no viewer subscribed to.
 
 A slow viewer costs the daemon nothing either: the SDK keeps a bounded outbox per viewer
 (`VIEWER_BACKLOG_MESSAGES`) and drops that viewer's oldest messages when it is full, never blocking the
-publisher. The SDK counts no dropped messages; it says so in a log line at most every few seconds, which
-this module counts (`viewer_overflows`) and logs as `event=live_viewer_behind`.
+publisher. The SDK counts no dropped messages; it says "outbox for client ... full" in a log line, at
+most once every 30 s for the whole process (one throttle, whichever viewer), which this module counts
+(`viewer_overflows`: some viewer was losing messages, not how many) and logs as
+`event=live_viewer_behind`.
 
 The protocol has no authentication (no token; the SDK offers TLS but no client check): config.py
 refuses a non-loopback address unless `live_allow_remote = true`. The SDK speaks subprotocol
@@ -189,7 +191,7 @@ class LivePublisher:
         if source is None or not channel.has_sinks():
             return
         try:
-            frame = source(None, 1.0)  # read_latest(max_age_ms=None, timeout_s=1.0): the newest, any age
+            frame = source(max_age_ms=None, timeout_s=1.0)  # FrameSource.read_latest: the newest, any age
         except CameraError as exc:
             if not self._frame_failing:  # once per outage, not twice a second
                 log_event("live_frame_failed", level="warning", error=str(exc))

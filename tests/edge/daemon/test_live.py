@@ -193,7 +193,7 @@ def test_a_viewer_that_never_reads_slows_no_look():
     try:
         sock = never_reading_viewer(daemon.live.address, list(LIVE_CHANNELS))
         answers = []
-        end = time.monotonic() + 90
+        end = time.monotonic() + 90  # the SDK says so at most once every 30 s per process
         while daemon.service.status()["live"]["viewer_overflows"] == 0:
             assert time.monotonic() < end, f"the viewer's outbox never overflowed: {daemon.service.status()}"
             answers.append(client.look("Find the book."))
@@ -274,3 +274,16 @@ def test_live_without_the_sdk_names_the_extra(monkeypatch):
         assemble(config, warm=False)
     assert err.value.message == LIVE_EXTRA_HINT
     assert "pip install 'eyevla-edge[record]'" in err.value.message and "\n" not in err.value.message
+
+
+def test_live_on_a_port_in_use_says_so_before_the_mount_opens():
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        config = load_config(None, {"port": "sim://?fast=1", "camera": CAMERA, "bundle": "reference",
+                                    "listen": "127.0.0.1:0", "live": f"127.0.0.1:{port}"}, **NO_DEFAULT)
+        with pytest.raises(click.ClickException) as err:
+            assemble(config, warm=False)
+    assert f"--live 127.0.0.1:{port}" in err.value.message and "in use" in err.value.message
+    assert "another port" in err.value.message and "\n" not in err.value.message
