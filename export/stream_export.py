@@ -311,10 +311,14 @@ def _quantize_vision(tmp: Path, settings) -> dict[str, Any]:
     """vision.onnx in `tmp` replaced by its static int8 copy; returns the manifest record."""
     from export.vision_quant import calibration_frames, quantize_vision_static
 
-    fp32 = tmp / "vision.fp32.onnx"
-    (tmp / fmt.VISION).replace(fp32)
-    record = quantize_vision_static(fp32, tmp / fmt.VISION, calibration_frames(settings, 16))
-    fp32.unlink()
+    # The fp32 graph moves aside with its external data file (a 7B tower's), whose name the graph holds.
+    aside = tmp / "vision.fp32"
+    aside.mkdir()
+    for name in (fmt.VISION, fmt.VISION + ".data"):
+        if (tmp / name).exists():
+            (tmp / name).replace(aside / name)
+    record = quantize_vision_static(aside / fmt.VISION, tmp / fmt.VISION, calibration_frames(settings, 16))
+    shutil.rmtree(aside)
     return record
 
 

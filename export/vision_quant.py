@@ -91,7 +91,9 @@ def quantize_vision_static(vision_path: str | Path, out_path: str | Path,
                            fmt: str = "qoperator") -> dict[str, Any]:
     """Write a statically quantized (int8 QDQ) copy of `vision_path` to `out_path`, calibrated on
     `frames` (vision inputs as `calibration_frames` makes them). The output is one self-contained
-    .onnx file. `fmt`: "qoperator" (fused int8 operators, the faster on the CPU EP) or "qdq".
+    .onnx file, or, when the input keeps its weights in external data (a 7B vision tower's fp32 graph is
+    2.7 GB, past protobuf's 2 GB), `out_path` plus `out_path.data` beside it (which must not be the
+    input's own data file). `fmt`: "qoperator" (fused int8 operators, the faster on the CPU EP) or "qdq".
     Returns the manifest record (`quantization.vision`) describing what was done."""
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -109,18 +111,37 @@ def quantize_vision_static(vision_path: str | Path, out_path: str | Path,
         raise VisionQuantError(f"{src}: expected one input (pixel_values), found "
                                f"{[i.name for i in model.graph.input]}")
     data = _checked_frames(model.graph.input[0], frames, src)
+    # Past 2 GB every intermediate (the folded graph, the calibrator's augmented copy) and the output
+    # must keep their weights in external data too, or protobuf refuses to write them.
+    large = any(t.data_location == onnx.TensorProto.EXTERNAL for t in model.graph.initializer)
+    if large and (dst.parent / (dst.name + ".data")).resolve() in _external_files(model, src):
+        raise VisionQuantError(f"{dst}: its data file would overwrite the input's external data; write "
+                               f"elsewhere")
     dst.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=dst.parent) as tmp:
         folded = Path(tmp) / "vision.folded.onnx"
-        quant_pre_process(str(src), str(folded), skip_symbolic_shape=True)
+        quant_pre_process(str(src), str(folded), skip_symbolic_shape=True, save_as_external_data=large,
+                          all_tensors_to_one_file=True, external_data_location=folded.name + ".data")
         _quantize(quantize_static, folded, dst, _Frames(model.graph.input[0].name, data),
                   quant_format=QuantFormat.QOperator if fmt == "qoperator" else QuantFormat.QDQ,
                   per_channel=per_channel, activation_type=QuantType.QUInt8,
-                  weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax)
+                  weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax,
+                  use_external_data_format=large)
     weights = "int8 symmetric" + (" per channel" if per_channel else " per tensor")
     return {"format": f"int8-static-{fmt}", "weights": weights,
             "activations": "uint8 MinMax", "ops": list(QUANTIZED_OPS), "const_weight_only": True,
             "calibration_frames": len(data), "calibration": "edge.sim.episodes train split"}
+
+
+def _external_files(model: Any, path: Path) -> set[Path]:
+    """The external data files `model` (loaded from `path` without its data) reads."""
+    out = set()
+    for t in model.graph.initializer:
+        if t.data_location == t.EXTERNAL:
+            location = next((e.value for e in t.external_data if e.key == "location"), None)
+            if location:
+                out.add((path.parent / location).resolve())
+    return out
 
 
 def _quantize(quantize_static, src: Path, dst: Path, reader: _Frames, **kwargs: Any) -> None:
@@ -131,6 +152,6 @@ def _quantize(quantize_static, src: Path, dst: Path, reader: _Frames, **kwargs: 
     try:
         quantize_static(str(src), str(dst), reader, op_types_to_quantize=list(QUANTIZED_OPS),
                         extra_options=dict(_EXTRA_OPTIONS), calibration_providers=["CPUExecutionProvider"],
-                        use_external_data_format=False, **kwargs)
+                        **kwargs)
     finally:
         root.setLevel(level)

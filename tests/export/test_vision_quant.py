@@ -85,3 +85,24 @@ def test_bad_inputs_are_named(tiny_bundle_fp32, frames, tmp_path):
         quantize_vision_static(tmp_path / "missing.onnx", tmp_path / "v.onnx", frames[0])
     with pytest.raises(VisionQuantError, match="at least 1 frame"):
         calibration_frames(Bundle.load(tiny_bundle_fp32, verify_hashes=False).preprocess, count=0)
+
+
+def test_a_vision_graph_with_external_data_quantizes_as_a_7b_one_must(tiny_bundle_fp32, frames, tmp_path):
+    """A 7B tower's fp32 graph (2.7 GB) keeps its weights in vision.onnx.data: the quantizer's
+    intermediates and output must too, and the same weights give the same int8 graph."""
+    calib, held_out = frames
+    src = tmp_path / "fp32" / "vision.onnx"
+    src.parent.mkdir()
+    onnx.save_model(onnx.load(str(tiny_bundle_fp32 / "vision.onnx")), str(src), save_as_external_data=True,
+                    all_tensors_to_one_file=True, location="vision.onnx.data", size_threshold=0)
+    out = tmp_path / "int8" / "vision.onnx"
+    quantize_vision_static(src, out, calib)
+    assert (out.parent / "vision.onnx.data").is_file()  # the weights beside the graph, as the input's
+    inline = tmp_path / "inline.onnx"
+    quantize_vision_static(tiny_bundle_fp32 / "vision.onnx", inline, calib)
+    for a, b in zip(_features(out, held_out), _features(inline, held_out), strict=True):
+        np.testing.assert_array_equal(a, b)
+    renamed = src.with_name("vision.fp32.onnx")  # a graph renamed beside its data file keeps its name
+    src.replace(renamed)
+    with pytest.raises(VisionQuantError, match="overwrite the input's external data"):
+        quantize_vision_static(renamed, src, calib)
