@@ -269,16 +269,29 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
 @click.option("--checkpoint-minutes", type=float, default=5.0, show_default=True,
               help="Minutes between checkpoints.")
 @click.option("--threads", type=int, default=1, show_default=True, help="torch CPU threads.")
+@click.option("--dataset", "datasets", multiple=True, type=click.Path(file_okay=False),
+              help="Also train on the recorded looks of this `eyevla-edge dataset` directory (samples.jsonl, "
+                   "images/, dataset.json; written for this run's model input size); repeatable. A look has "
+                   "only its target's box: under --aux dense its per-token classes (vision, position's "
+                   "label part) and the query's label are masked, never made up; the answer loss, the grid "
+                   "rows/columns, the box and attention on the target's tokens and the answer box stay. "
+                   "--resume needs the same --dataset (recorded in train-log.json).")
+@click.option("--dataset-share", type=click.FloatRange(0, 1, min_open=True), default=None,
+              help="The share of each batch drawn from --dataset (1: the recorded looks alone)  "
+                   "[default: 0.25; a resumed run keeps its own]")
 def train_command(out: str, steps: int | None, minutes: float | None, device: str, resume: bool, seed: int,
                   size: str, batch: int, lr: float, aux: str, aux_layer: int | None, digit_weight: float,
-                  eval_count: int, eval_minutes: float, checkpoint_minutes: float, threads: int) -> None:
-    """Train a small EyeVLA (Qwen2.5-VL architecture) from scratch on virtual-camera episodes."""
+                  eval_count: int, eval_minutes: float, checkpoint_minutes: float, threads: int,
+                  datasets: tuple[str, ...], dataset_share: float | None) -> None:
+    """Train a small EyeVLA (Qwen2.5-VL architecture) from scratch on virtual-camera episodes, and on
+    recorded looks (--dataset)."""
     require_build_side("train")
     from export.train import TrainConfig, TrainError, train
 
     cfg = TrainConfig(out=out, steps=steps, minutes=minutes, device=device, seed=seed, size=size, batch=batch,
                       lr=lr, aux=aux, aux_layer=aux_layer, digit_weight=digit_weight, eval_count=eval_count,
-                      eval_s=eval_minutes * 60, checkpoint_s=checkpoint_minutes * 60, threads=threads)
+                      eval_s=eval_minutes * 60, checkpoint_s=checkpoint_minutes * 60, threads=threads,
+                      datasets=datasets, dataset_share=dataset_share)
     try:
         train(cfg, resume=resume, say=click.echo)
     except (TrainError, ValueError, OSError) as exc:

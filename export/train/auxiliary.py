@@ -23,6 +23,9 @@ in the resume state, never in the checkpoint), so the exported model is plain Qw
   label, read from the instruction), the vision tokens' box *offsets* from their own centre, a linear
   *grid* code, and the attention part weighted 2. Measured no better in its first 27 minutes
   (docs/reference-model.md); kept so that run can be repeated.
+
+A recorded look (`export.train.recorded`, `Sample.dense` False) has only its target's box: its token
+classes and query label are IGNORE, and `dense_losses` counts only the parts that box gives.
 """
 
 from __future__ import annotations
@@ -111,10 +114,23 @@ def pointer_loss(head, hidden, batch: dict[str, Any], image_mask) -> Any:
     return F.cross_entropy(scores.float(), batch["pointer"])
 
 
+def _cross_entropy(logits, targets) -> Any:
+    """Cross-entropy over the targets that are not IGNORE (-100); 0 (with a gradient path) when none is."""
+    F = _torch().nn.functional
+    if not bool((targets != -100).any()):
+        return logits.sum() * 0.0
+    return F.cross_entropy(logits.float(), targets)
+
+
 def dense_losses(heads, seen: dict[str, Any], batch: dict[str, Any], image_mask,
                  attention_weight: float = 1.0) -> dict[str, Any]:
     """The dense parts (see the module doc), each a scalar; `seen` is a `LayerTap`'s capture. The
-    dense+query parts are added where `heads` has their heads."""
+    dense+query parts are added where `heads` has their heads.
+
+    A recorded look (`batch["token_labels"]` IGNORE throughout: only its target's box is known) feeds
+    only the parts that need no more than that box: the grid rows and columns, the box (and offsets) on
+    the target's own tokens, the attention on them, the answer box. The token classes (vision, the
+    label part of position) and the query's label are masked for it, never made up."""
     torch = _torch()
     F = torch.nn.functional
     b = image_mask.shape[0]
@@ -125,15 +141,16 @@ def dense_losses(heads, seen: dict[str, Any], batch: dict[str, Any], image_mask,
     grid_col = (torch.arange(n, device=labels.device) % cols).expand(b, n)
     embeds = seen["embeds"][image_mask].view(b, n, -1)
     inner = seen["in"][image_mask].view(b, n, -1)
-    on_object = labels > 0
+    target = batch["target_tokens"]  # [B, N] bool: the target's tokens
+    on_object = (labels > 0) | target  # a recorded look's only known object is its target
     rows = heads["row"].out_features
     centre = torch.stack([(grid_col + 0.5) / cols, (grid_row + 0.5) / rows], -1).float()  # [B, N, 2]
     scale = boxes.new_tensor([cols, rows, cols, rows])
     offset = (boxes - centre.repeat(1, 1, 2)) * scale  # box edges from the token's centre, in tokens
-    out = {"vision": F.cross_entropy(heads["vision"](embeds).flatten(0, 1).float(), labels.flatten()),
+    out = {"vision": _cross_entropy(heads["vision"](embeds).flatten(0, 1), labels.flatten()),
            "position": (F.cross_entropy(heads["row"](inner).flatten(0, 1).float(), grid_row.flatten())
                         + F.cross_entropy(heads["col"](inner).flatten(0, 1).float(), grid_col.flatten())
-                        + F.cross_entropy(heads["label"](inner).flatten(0, 1).float(), labels.flatten())),
+                        + _cross_entropy(heads["label"](inner).flatten(0, 1), labels.flatten())),
            "box": 4 * F.smooth_l1_loss(heads["box"](inner)[on_object].float(), boxes[on_object],
                                        beta=0.05)}
     if "offset" in heads:
@@ -145,13 +162,12 @@ def dense_losses(heads, seen: dict[str, Any], batch: dict[str, Any], image_mask,
     # Attention of the supervised head from each answer position to the image tokens.
     queries = batch["answer_queries"]  # [B, S] bool: positions that predict an answer token
     attn = seen["attn"][:, ATTENTION_HEAD]  # [B, S, S]
-    target = (labels == batch["target_label"][:, None])  # [B, N]
     image_attn = attn[image_mask[:, None, :].expand_as(attn)].view(b, attn.shape[1], n)
     mass = (image_attn * target[:, None, :]).sum(-1)  # [B, S]
     out["attention"] = -attention_weight * torch.log(mass[queries].float() + 1e-6).mean()
     if "query" in heads:
         target_labels = batch["target_label"][:, None].expand(b, queries.shape[1])[queries]
-        out["query"] = F.cross_entropy(heads["query"](seen["in"][queries]).float(), target_labels)
+        out["query"] = _cross_entropy(heads["query"](seen["in"][queries]), target_labels)
     target_box = batch["target_box"][:, None, :].expand(b, queries.shape[1], 4)[queries]
     out["answer_box"] = 4 * F.smooth_l1_loss(heads["answer_box"](seen["out"][queries]).float(), target_box,
                                              beta=0.05)

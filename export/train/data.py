@@ -38,6 +38,7 @@ from edge.sim.scene import LABELS
 
 DEFAULT_IMAGE_SIZE = (224, 168)  # model input (width, height): a 6x8 grid of 48 merged image tokens
 DEFAULT_CAMERA_SPEC = REFERENCE_CAMERA_SPEC  # the reference model's camera: appearance scenes, half scale
+IGNORE = -100  # a class target no loss counts (torch's cross-entropy ignore_index)
 SPECIAL_TOKENS = ("<|box_start|>", "<|box_end|>", "<|im_end|>", "<|image_pad|>", "<|vision_start|>",
                   "<|vision_end|>", "<|im_start|>")
 
@@ -53,14 +54,24 @@ class Sample:
     grid_thw: tuple[int, int, int]
     box: tuple[int, int, int, int]
     pointer: int  # merged image token (row-major on the merged grid) holding the box centre
-    episode: Episode
+    episode: Episode | None  # None: a recorded look (export.train.recorded), not a generated episode
     token_labels: np.ndarray  # int64 [n_tokens]: 0 background, 1 + LABELS index of the covering object
     token_boxes: np.ndarray  # float32 [n_tokens, 4]: that object's clipped box / input size (0 if none)
+    # False for a recorded look: only the target's box is known, so token_labels is IGNORE throughout and
+    # token_boxes holds the target's box on the target's tokens only (the dense losses mask the rest).
+    dense: bool = True
 
     @property
     def target_label(self) -> int:
-        """The target's class in `token_labels`."""
-        return 1 + LABELS.index(self.episode.label)
+        """The target's class in `token_labels` (IGNORE for a recorded look: its label is not known)."""
+        return 1 + LABELS.index(self.episode.label) if self.episode is not None else IGNORE
+
+    @property
+    def target_tokens(self) -> np.ndarray:
+        """bool [n_tokens]: the target's tokens (for a recorded look, those that carry its box)."""
+        if self.dense:
+            return self.token_labels == self.target_label
+        return self.token_boxes.any(axis=1)
 
 
 @dataclass(frozen=True)
@@ -187,6 +198,26 @@ class SampleEncoder:
         return Sample(ids, len(prompt), prepared.pixel_values, prepared.grid_thw, box, pointer, episode,
                       labels, boxes)
 
+    def token_at(self, box: Sequence[float]) -> int:
+        """The merged token (row-major) under the centre of `box` (model-input pixels)."""
+        return self._token_at(box)
+
+    def box_tokens(self, box: tuple[int, int, int, int]) -> np.ndarray:
+        """bool [n_tokens]: the tokens `dense_targets` gives an object of `box` (their centres inside it,
+        and the token under its centre)."""
+        rows, cols = self.grid
+        f = self.image.factor
+        cx, cy = (np.arange(cols) + 0.5) * f, (np.arange(rows) + 0.5) * f
+        x1, y1, x2, y2 = box
+        inside = ((cy[:, None] >= y1) & (cy[:, None] < y2) & (cx[None, :] >= x1) & (cx[None, :] < x2))
+        inside = inside.reshape(-1)
+        inside[self._token_at(box)] = True
+        return inside
+
+    def unit_box(self, box: Sequence[float]) -> np.ndarray:
+        """float32 [4]: a model-input pixel box over the input size (0..1), as `token_boxes` holds it."""
+        return np.asarray(box, np.float32) / np.array([self.width, self.height] * 2, np.float32)
+
     def _token_at(self, box: Sequence[float]) -> int:
         """The merged token (row-major) under the centre of `box` (model-input pixels)."""
         cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
@@ -202,21 +233,15 @@ class SampleEncoder:
         wins its own tokens, so the pointer token is always the target's. `found`: every object's box in
         the start frame (`VirtualPTZCamera.targets`), `frame_size` that frame's (width, height)."""
         rows, cols = self.grid
-        f = self.image.factor
         labels = np.zeros(rows * cols, np.int64)
         boxes = np.zeros((rows * cols, 4), np.float32)
-        centres_x = (np.arange(cols) + 0.5) * f
-        centres_y = (np.arange(rows) + 0.5) * f
-        scale = np.array([self.width, self.height, self.width, self.height], np.float32)
         objects = [(label, self.input_box(episode, b)) for label, b in found.items()
                    if b is not None and label != episode.label and _overlaps(b, frame_size)]
         objects.append((episode.label, target_box))
-        for label, (x1, y1, x2, y2) in objects:
-            inside = ((centres_y[:, None] >= y1) & (centres_y[:, None] < y2)
-                      & (centres_x[None, :] >= x1) & (centres_x[None, :] < x2)).reshape(-1)
-            inside[self._token_at((x1, y1, x2, y2))] = True
+        for label, box in objects:
+            inside = self.box_tokens(box)
             labels[inside] = 1 + LABELS.index(label)
-            boxes[inside] = np.array([x1, y1, x2, y2], np.float32) / scale
+            boxes[inside] = self.unit_box(box)
         assert labels[pointer] == 1 + LABELS.index(episode.label)
         return labels, boxes
 

@@ -7,6 +7,8 @@ answer tokens' cross-entropy, plus an auxiliary loss (`export.train.auxiliary`):
 supervises the LM's own retrieval of the target (image-token classes, grid positions and boxes, one
 attention head's mass on the target, the retrieved box), `pointer` a side head's pick of the target's
 centre token at `<|box_start|>` (REFERENCE-MODEL-NOTES.md: supervise the language model's choice).
+`--dataset DIR` (`export.train.recorded`) draws a share of each batch from recorded looks a person
+labelled (`eyevla-edge dataset`), whose dense terms that need every object are masked.
 
 `--out` is the checkpoint directory itself, exactly what `eyevla-export build` reads (config,
 safetensors, tokenizer, preprocessor_config.json), written every `checkpoint_s` and at the end, with
@@ -61,6 +63,14 @@ from export.train.data import (
     default_settings,
     eval_samples,
 )
+from export.train.recorded import (
+    DatasetError,
+    RecordedStream,
+    mix_line,
+    open_datasets,
+    read_datasets,
+    recorded_count,
+)
 
 SIZES = ("tiny", "reference")
 # The curricula: the default, and the eval task's stage alone (a run continued from a trained model).
@@ -110,6 +120,8 @@ class TrainConfig:
     camera_spec: str = DEFAULT_CAMERA_SPEC
     threads: int = 1  # 2 threads on a shared 2-core machine were 100x slower per op than 1
     stages: str = "full"  # the curriculum: "full" (DEFAULT_STAGES) or "final" (the eval task throughout)
+    datasets: tuple[str, ...] = ()  # `eyevla-edge dataset` directories (export.train.recorded)
+    dataset_share: float | None = None  # the share of each batch drawn from them (None: 0.25)
 
     def check(self) -> None:
         if self.steps is None and self.minutes is None:
@@ -124,6 +136,12 @@ class TrainConfig:
             raise TrainError(f"stages {self.stages!r} is unknown; use one of {tuple(STAGES)}")
         if self.batch < 1 or self.lr <= 0:
             raise TrainError(f"batch ({self.batch}) must be >= 1 and lr ({self.lr}) > 0")
+        if self.dataset_share is not None and not self.datasets:
+            raise TrainError("--dataset-share is the share of recorded looks in a batch: give --dataset DIR "
+                             "too")
+        if self.dataset_share is not None and not 0 < self.dataset_share <= 1:
+            raise TrainError(f"--dataset-share ({self.dataset_share}) must lie in (0, 1]; 1: the recorded "
+                             f"looks alone")
 
 
 # ---------------------------------------------------------------------------------- the model
@@ -175,6 +193,7 @@ def collate(samples: list[Sample], pad_id: int, image_pad_id: int, device: str) 
             "token_labels": torch.from_numpy(np.stack([s.token_labels for s in samples])).to(device),
             "token_boxes": torch.from_numpy(np.stack([s.token_boxes for s in samples])).to(device),
             "target_label": torch.tensor([s.target_label for s in samples], device=device),
+            "target_tokens": torch.from_numpy(np.stack([s.target_tokens for s in samples])).to(device),
             "target_box": torch.from_numpy(np.stack([s.token_boxes[s.pointer] for s in samples])).to(device)}
 
 
@@ -272,7 +291,7 @@ def _write_log(out: Path, log: dict[str, Any]) -> None:
     tmp.replace(out / LOG_FILE)
 
 
-_NOT_LOSSES = ("step", "samples", "lr", "elapsed_s", "stage", "text")
+_NOT_LOSSES = ("step", "samples", "recorded", "lr", "elapsed_s", "stage", "text")
 
 
 def plot_loss(out: Path, log: dict[str, Any]) -> Path | None:
@@ -365,11 +384,20 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise TrainError("--device cuda: torch sees no CUDA device here; use --device cpu")
     torch.set_num_threads(max(1, cfg.threads))
+    datasets = read_datasets(cfg.datasets, cfg.image_size) if not resume else []  # before --out is written
     model, tokenizer, state = _start(cfg, out, resume)
     cfg.check()
+    encoder = SampleEncoder(tokenizer, tuple(cfg.image_size))
+    try:
+        datasets, cfg.dataset_share = open_datasets(cfg.datasets, cfg.dataset_share, encoder, state, datasets)
+    except DatasetError as exc:
+        if not resume:  # leave --out as empty as it was
+            for f in out.iterdir():
+                shutil.rmtree(f) if f.is_dir() else f.unlink()
+        raise TrainError(str(exc)) from None
+    fingerprints = [d.fingerprint() for d in datasets]
     out.mkdir(parents=True, exist_ok=True)
     model.to(cfg.device).train()
-    encoder = SampleEncoder(tokenizer, tuple(cfg.image_size))
     curriculum = Curriculum(default_settings(cfg.camera_spec), STAGES[cfg.stages])
     hidden = model.config.text_config.hidden_size
     head = aux_heads(cfg.aux, hidden, len(LABELS), encoder.grid)
@@ -395,6 +423,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     # would otherwise pull the trained model around); the model's warm-up starts after them.
     heads_first = int(state.get("heads_first", 0)) if state is not None else 0
     log: dict[str, Any] = {"config": asdict(cfg), "runs": [], "train": [], "eval": []}
+    log["datasets"] = fingerprints
     step, position, elapsed_before = 0, 0, 0.0
     if state is not None:
         if state.get("optimizer") is not None:  # None: a run started from a checkpoint's weights
@@ -409,6 +438,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
                 log[key] = state[key]
     log["runs"].append(sitting(cfg, step, position, elapsed_before))
     stream = SampleStream(encoder, curriculum, seed=cfg.seed, position=position)
+    recorded = (RecordedStream(encoder, datasets, seed=cfg.seed,
+                               position=int((state or {}).get("dataset_position", 0))) if datasets else None)
+    if recorded is not None:
+        log["runs"][-1]["start_recorded"] = recorded.position
     held_out = (eval_samples(encoder, curriculum.final, cfg.eval_count, seed=cfg.seed)
                 if cfg.eval_count else [])
     pad_id, image_pad = int(tokenizer.pad_token_id), encoder.token_ids["<|image_pad|>"]
@@ -419,6 +452,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     n_params = sum(p.numel() for p in model.parameters())
     say(f"training {cfg.size} ({n_params / 1e6:.2f}M parameters) on {cfg.device}, batch {cfg.batch}, "
         f"aux {cfg.aux}, from step {step} -> {out}")
+    if recorded is not None:
+        say(mix_line(datasets, cfg.dataset_share, cfg.aux in ATTENTION_WEIGHT))
     t0 = time.monotonic()
     last_eval = last_ckpt = t0
     window: list[dict[str, float]] = []
@@ -431,12 +466,16 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
 
     def checkpoint() -> None:
         state = {"step": step, "position": stream.position, "optimizer": opt.state_dict(),
+                 "dataset_position": recorded.position if recorded is not None else 0,
+                 "datasets": fingerprints,
                  "head": head.state_dict() if head is not None else None,
                  "elapsed_s": elapsed_before + time.monotonic() - t0, "train": log["train"],
                  "eval": log["eval"], "config": asdict(cfg), "runs": log["runs"],
                  "history": log.get("history"), "heads_first": heads_first, "best": log.get("best")}
         log["runs"][-1].update(end_step=step, end_samples=stream.position,
                                end_elapsed_s=round(state["elapsed_s"], 1))
+        if recorded is not None:
+            log["runs"][-1]["end_recorded"] = recorded.position
         save(out, model, tokenizer, out / "preprocessor_config.json", state)
         _write_log(out, log)
         plot_loss(out, log)
@@ -473,7 +512,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
                                          if step >= heads_first else 0.0)
             for g in opt.param_groups[1:]:
                 g["lr"] = cfg.lr * lr_factor(step, progress, cfg.warmup_steps)
-            batch = collate(stream.batch(cfg.batch, progress), pad_id, image_pad, cfg.device)
+            mixed = recorded_count(cfg.dataset_share, cfg.batch, step) if recorded is not None else 0
+            samples = stream.batch(cfg.batch - mixed, progress) + (recorded.take(mixed) if mixed else [])
+            batch = collate(samples, pad_id, image_pad, cfg.device)
             parts = losses(model, head, batch, image_pad, cfg.aux, tap, weights)
             loss = parts["text"] + cfg.aux_weight * sum(v for k, v in parts.items() if k != "text")
             opt.zero_grad(set_to_none=True)
@@ -484,13 +525,16 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
             window.append({k: float(v.detach()) for k, v in parts.items()})
             if step % cfg.log_every == 0 or progress_now() >= 1.0:
                 spent = time.monotonic() - t0
-                entry = {"step": step, "samples": stream.position, "lr": opt.param_groups[0]["lr"],
+                entry = {"step": step, "samples": stream.position,
+                         **({"recorded": recorded.position} if recorded is not None else {}),
+                         "lr": opt.param_groups[0]["lr"],
                          "elapsed_s": round(elapsed_before + spent, 1),
                          "stage": curriculum.stage_at(progress),
                          **{k: float(np.mean([w[k] for w in window])) for k in window[0]}}
                 log["train"].append(entry)
                 window = []
-                rate = (stream.position - position) / max(spent, 1e-9)
+                drawn = recorded.position - log["runs"][-1]["start_recorded"] if recorded is not None else 0
+                rate = (stream.position - position + drawn) / max(spent, 1e-9)
                 done = progress_now()
                 eta = (1.0 - done) * spent / max(done - _progress_at_start(state, cfg), 1e-9)
                 say(f"step {step}" + (f"/{cfg.steps}" if cfg.steps else "") + f" loss {entry['text']:.4f}"
@@ -511,8 +555,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     if tap is not None:
         tap.remove()
     checkpoint()
-    say(f"wrote {out} (step {step}, {stream.position} samples); log {out / LOG_FILE}, "
-        f"curve {out / PLOT_FILE}")
+    say(f"wrote {out} (step {step}, {stream.position} samples"
+        + (f", {recorded.position} recorded" if recorded is not None else "")
+        + f"); log {out / LOG_FILE}, curve {out / PLOT_FILE}")
     return log
 
 
