@@ -94,9 +94,17 @@ def build_options(bundle: str, work: Path, calib: int) -> dict[str, str]:
     out = {}
     for fmt in ("qoperator", "qdq"):
         out[f"int8-{fmt}"] = str(work / f"vision.int8-{fmt}.onnx")
-        quantize_vision_static(b.vision_path, out[f"int8-{fmt}"], frames, fmt=fmt)
+        if not Path(out[f"int8-{fmt}"]).exists():  # a 7B tower's calibration takes minutes: reuse it
+            quantize_vision_static(b.vision_path, out[f"int8-{fmt}"], frames, fmt=fmt)
     out["fp16"] = str(work / "vision.fp16.onnx")
-    onnx.save(convert_float_to_float16(onnx.load(str(b.vision_path)), keep_io_types=True), out["fp16"])
+    if not Path(out["fp16"]).exists():
+        # Past 2 GB (a 7B tower) the converter's shape inference cannot serialise the model: skip it,
+        # and write the fp16 graph's weights (1.35 GB at 7B) beside it.
+        large = Path(str(b.vision_path) + ".data").exists()
+        model = convert_float_to_float16(onnx.load(str(b.vision_path)), keep_io_types=True,
+                                         disable_shape_infer=large)
+        onnx.save(model, out["fp16"], save_as_external_data=large, all_tensors_to_one_file=True,
+                  location=Path(out["fp16"]).name + ".data")
     return out
 
 
