@@ -216,7 +216,7 @@ def check_cpu() -> list[Check]:
 
 def check_bundle(bundle_dir: str | None, quick: bool) -> list[Check]:
     from edge.inference.bundle import Bundle, BundleError
-    from edge.inference.cpu import detect, weight_format_advice
+    from edge.inference.cpu import detect, weight_format_advice, weight_format_speed
     from edge.inference.reference import ReferenceBundleMissing, resolve_bundle
 
     try:
@@ -232,6 +232,10 @@ def check_bundle(bundle_dir: str | None, quick: bool) -> list[Check]:
     out = [Check(OK, "bundle", f"{path}: {manifest.get('model_id', '?')}, target {target}, {hashes}")]
     out.append(Check(level, "bundle format", advice,
                      "eyevla-export build --model CHECKPOINT --out BUNDLE (7-bit int8 weights by default)"))
+    speed = weight_format_speed(manifest, detect()) if target == "cpu" else None
+    if speed is not None:
+        out.append(Check(WARN, "bundle speed", speed[1],
+                         "eyevla-export build --model CHECKPOINT --out BUNDLE --target cpu"))
     return out
 
 

@@ -6,6 +6,10 @@ int8 weights) on x86 without VNNI sums pairs of products in saturating 16-bit la
 `vpmaddubsw`), so full-range 8-bit weights lose accuracy there, and only there. Bundles built since
 7-bit weights became the default (manifest `quantization.decoder.weight_bits: 7`) are exact on every
 CPU; `weight_format_advice` says so, or warns, for a given bundle on this CPU.
+
+Speed differs by format too, and the CPU EP's int8 MatMulInteger is the fastest whole decision on
+every x86 CPU measured (`bench/bench_7b.py`, 7B stand-in, 2 threads): `weight_format_speed` warns when a
+bundle in another format decides on an x86 CPU.
 """
 
 from __future__ import annotations
@@ -90,3 +94,20 @@ def weight_format_advice(manifest: dict[str, Any], isa: CpuIsa) -> tuple[str, st
     return "warn", ("weights int8 (8-bit, full range) on a CPU without VNNI: onnxruntime's AVX2 kernel "
                     "saturates and decisions get less accurate; rebuild the bundle with this version's "
                     "`eyevla-export build` (7-bit int8 weights) or use --weights nbits8")
+
+
+# 7B stand-in decision time at 2 threads relative to the int8 bundle's, measured side by side
+# (bench/bench_7b.py): on an AVX2-only EPYC (Zen 2) and an AVX-512 VNNI EPYC (Zen 4).
+SLOWER_THAN_INT8 = {"nbits4": "1.05x on an AVX2 EPYC, 1.66x on an AVX-512 VNNI EPYC",
+                    "nbits8": "1.94x on an AVX2 EPYC"}
+
+
+def weight_format_speed(manifest: dict[str, Any], isa: CpuIsa) -> tuple[str, str] | None:
+    """("warn", one line) when this bundle's decoder format decides slower than int8 would on this
+    CPU's onnxruntime CPU kernels (x86, measured); None when there is nothing to say."""
+    fmt = manifest.get("quantization", {}).get("weight_format")
+    if fmt not in SLOWER_THAN_INT8 or not isa.is_x86:
+        return None
+    return "warn", (f"weights {fmt} on an x86 CPU: onnxruntime's MatMulNBits prefill is slower than int8's "
+                    f"MatMulInteger here (a 7B decision takes {SLOWER_THAN_INT8[fmt]} the int8 bundle's "
+                    f"time); for the CPU build with --target cpu (int8, 7-bit weights)")

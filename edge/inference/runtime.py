@@ -29,7 +29,7 @@ import numpy as np
 from edge.actions import AXES, Action
 from edge.inference import cpu
 from edge.inference.bundle import Bundle
-from edge.inference.cpu import weight_format_advice
+from edge.inference.cpu import weight_format_advice, weight_format_speed
 from edge.inference.generate import (
     DecoderRunner,
     EmbedRunner,
@@ -308,6 +308,9 @@ class Runtime:
         rt.format_advice = (level, advice)
         if level != "ok":
             log_fields(logging.WARNING, "weight_format", advice=advice)
+        speed = weight_format_speed(bundle.manifest, cpu.detect())
+        if speed is not None and rt.providers_in_use["decoder"]["providers"][0] == "CPUExecutionProvider":
+            log_fields(logging.WARNING, "weight_format_speed", advice=speed[1])
         return rt
 
     # ------------------------------------------------------------------ pieces

@@ -53,6 +53,19 @@ def test_full_range_int8_weights_warn_only_where_they_saturate(isa):
     assert cpu.weight_format_advice(new, amd)[0] == "ok" and cpu.weight_format_advice(nbits, amd)[0] == "ok"
 
 
+def test_formats_slower_than_int8_on_x86_are_named(isa):
+    amd, xeon = isa(AVX2_ONLY), isa(XEON)
+    nbits4 = {"quantization": {"weight_format": "nbits4"}}
+    int8 = {"quantization": {"weight_format": "int8"}}
+    if amd.is_x86:
+        level, line = cpu.weight_format_speed(nbits4, amd)
+        assert level == "warn" and "nbits4" in line and "--target cpu" in line
+        assert cpu.weight_format_speed({"quantization": {"weight_format": "nbits8"}}, xeon)[0] == "warn"
+    assert cpu.weight_format_speed(int8, amd) is None and cpu.weight_format_speed({}, xeon) is None
+    arm = cpu.CpuIsa(model="Cortex-A78AE", machine="aarch64", flags=frozenset())
+    assert cpu.weight_format_speed(nbits4, arm) is None  # not measured there: nothing claimed
+
+
 def test_int8_bundles_carry_7_bit_weights_from_both_writers(tiny_bundle_int8, tiny_checkpoint, tmp_path):
     from export.stream_export import build_bundle_streamed
 
