@@ -119,12 +119,9 @@ def show_progress(quiet: bool, stream: Any = None) -> bool:
 
 
 def _quiet_logs() -> None:
-    import logging
-
     from edge.daemon.logs import setup_logging
 
-    setup_logging("error")
-    logging.getLogger("firmware_bridge").setLevel(logging.ERROR)  # the mock's banner notes
+    setup_logging("error")  # the firmware bridge's too: the mock's banner notes
 
 
 def _run(bundle: str, options: Any, threads: int, label: str, providers: Any = None,

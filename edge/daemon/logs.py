@@ -79,6 +79,7 @@ def setup_logging(level: str = "info", stream: TextIO | None = None) -> None:
     _logger.propagate = False
     for name in OTHER_LOGGERS:
         logging.getLogger(name).addHandler(handler)
+        logging.getLogger(name).setLevel(level.upper())  # at `level` too, whatever set it before
 
 
 # Prometheus text exposition: counters, gauges and histograms, with labels, thread-safe.

@@ -125,7 +125,8 @@ def test_without_the_export_extra_one_line_and_exit_2(monkeypatch, tmp_path):
 def test_verify_shows_progress_per_prompt_and_explains_a_failure(tiny_checkpoint, tiny_bundle_int8):
     res = CliRunner().invoke(export_cli, ["verify", "--model", str(tiny_checkpoint), "--bundle",
                                           str(tiny_bundle_int8), "-n", "2", "--steps", "4",
-                                          "--min-agreement", "1.01"])
+                                          "--min-clear-agreement", "1.01"])  # a bound no bundle meets
     assert res.exit_code == 1
     assert "[1/2] " in res.output and "[2/2] " in res.output and "bbox + action" in res.output
-    assert "what it means: bbox + action" in res.output and "--weights nbits8" in res.output
+    assert "FAIL: clear-margin top-1 agreement 100.0% < 101%" in res.output
+    assert "what it means: fidelity" in res.output and "--weights nbits8" in res.output

@@ -32,8 +32,15 @@ def test_a_small_bundle_gets_one_thread_and_a_large_one_every_core(tmp_path, mon
 
 
 def test_the_runtime_states_its_thread_choice(caplog):
-    caplog.set_level(logging.INFO)
-    rt = Runtime.load(reference_bundle_dir(), threads=0)
+    # Listen on the layer's own logger: a daemon test earlier in the session may have set up the
+    # daemon's logging, which stops the `eyevla` tree propagating to the root (caplog's handler).
+    logger = logging.getLogger("eyevla.inference")
+    logger.addHandler(caplog.handler)
+    caplog.set_level(logging.INFO, logger="eyevla.inference")
+    try:
+        rt = Runtime.load(reference_bundle_dir(), threads=0)
+    finally:
+        logger.removeHandler(caplog.handler)
     assert rt.threads == 1 and rt.threads_why.startswith("auto:")
     assert "threads=1" in caplog.text and "event=providers" in caplog.text
     assert Runtime.load(reference_bundle_dir(), threads=2).threads_why == "given"
