@@ -20,13 +20,16 @@ from edge.inference.runtime import Runtime
 
 ROOT = Path(__file__).resolve().parents[2]
 CHECKPOINT = ROOT / "export" / "reference_checkpoint"
-# On these 20 episodes (deterministic for a given bundle) the shipped model measured IoU > 0.5 on 25%,
-# mean IoU 0.169 and tilt MAE 8.3° (docs/reference-model.md has the 200-episode table); an early
-# checkpoint of another run that did not ground yet (run D, step ~900) measured tilt MAE 11.3° on
-# them, and 0% IoU > 0.5 with mean IoU 0.015 on the first 10. The floors sit between.
+# On these 20 episodes (deterministic for a given bundle) the shipped bundle (the run continued to step
+# 1667, 7-bit int8) measured IoU > 0.5 on 15%, mean IoU 0.136 and tilt MAE 9.9°; the one before it
+# 20%, 0.156 and 7.9° here (docs/reference-model.md has the 200-episode table, where the new one is
+# better on IoU > 0.5, mean IoU and CR@1 and 0.8° worse on tilt); an early checkpoint of another run that
+# did not ground yet (run D, step ~900) measured tilt MAE 11.3° on them, and 0% IoU > 0.5 with mean IoU
+# 0.015 on the first 10. The bounds sit just outside today's: one episode of IoU > 0.5, mean IoU
+# 0.11 (19% under), tilt 10.8° (9% over).
 FLOOR_IOU_HIT = 0.10
-FLOOR_IOU_MEAN = 0.08
-CEILING_TILT_MAE = 10.0
+FLOOR_IOU_MEAN = 0.11
+CEILING_TILT_MAE = 10.8
 
 
 def test_reference_resolves_to_the_packaged_bundle_and_its_hashes_check():
