@@ -337,6 +337,10 @@ def check_port(port: str | None, user: str | None) -> list[Check]:
         owner = str(st.st_uid)
     where = f"{port} ({owner}:{group}, mode {stat.filemode(st.st_mode)})"
     if not may_open(st, uid, gids):
+        if st.st_mode & 0o060 != 0o060:  # the group may not read and write it: joining it would not help
+            return [Check(FAIL, "port", f"{where}: user {name} may not open it, and its group may not either",
+                          "give the node a group and mode with a udev rule (systemd/99-eyevla.rules: "
+                          "GROUP=\"dialout\", MODE=\"0660\"), then add the user to that group")]
         return [Check(FAIL, "port", f"{where}: user {name} may not open it",
                       f"sudo usermod -aG {group} {name} (then log in again); for the service: "
                       f"SupplementaryGroups={group} in its unit")]

@@ -72,6 +72,11 @@ def test_a_port_the_user_may_not_open_fails_with_the_group_to_join(tmp_path):
     assert done.exit_code == 1, done.output
     line = next(x for x in done.output.splitlines() if x.startswith("fail  port"))
     assert "user nobody may not open it" in line and "usermod -aG" in done.output
+    os.chmod(node, stat.S_IRUSR | stat.S_IWUSR)  # 0600: no group would help, a udev rule would
+    done = _doctor("--port", str(node), "--user", nobody, "--json")
+    port = _by_name(done.output)["port"]
+    assert port["level"] == "fail" and "its group may not either" in port["detail"], port
+    assert "udev" in port["fix"] and "usermod" not in port["fix"]
     absent = _doctor("--port", str(tmp_path / "ttyUSB8"), "--json")
     assert _by_name(absent.output)["port"]["level"] == "fail" and absent.exit_code == 1
 
