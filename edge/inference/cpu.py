@@ -110,4 +110,4 @@ def weight_format_speed(manifest: dict[str, Any], isa: CpuIsa) -> tuple[str, str
         return None
     return "warn", (f"weights {fmt} on an x86 CPU: onnxruntime's MatMulNBits prefill is slower than int8's "
                     f"MatMulInteger here (a 7B decision takes {SLOWER_THAN_INT8[fmt]} the int8 bundle's "
-                    f"time); for the CPU build with --target cpu (int8, 7-bit weights)")
+                    f"time); for the CPU, build with --target cpu (int8, 7-bit weights)")
