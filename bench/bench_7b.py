@@ -37,7 +37,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
-INSTRUCTION = "What is the brand of the pen on the table?"
+from bench_runtime import INSTRUCTION, _timed, frame_bgr, read_bandwidth_gbs  # noqa: E402
+
 HEAD_POSITIONS = 33  # system prompt through <|vision_start|>: the prompt head the runtime caches
 
 
@@ -92,27 +93,6 @@ def gemm_gops(m: int, k: int, n: int, fmt: str, threads: int) -> float:
     return 2.0 * m * k * n / best / 1e9
 
 
-def read_bandwidth_gbs(threads: int, mb: int = 1024) -> float:
-    """Best-of-5 read bandwidth, GB/s: numpy sums over `mb` MB split over `threads` threads."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    a = np.ones(mb * 1024 * 1024 // 4, dtype=np.float32)
-    parts = np.array_split(a, threads)
-    with ThreadPoolExecutor(threads) as pool:
-        def once() -> None:
-            list(pool.map(np.sum, parts))
-
-        once()
-        best = min(_timed(once) for _ in range(5))
-    return a.nbytes / best / 1e9
-
-
-def _timed(fn) -> float:
-    t = time.perf_counter()
-    fn()
-    return time.perf_counter() - t
-
-
 def peak_rss_gib() -> float:
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
@@ -123,7 +103,6 @@ def peak_rss_gib() -> float:
 # ------------------------------------------------------------------------------------------- child
 def child(bundle_dir: Path, config: dict, threads: int, repeats: int) -> dict:
     """One bundle at one thread count: stages with the prompt-head cache on and off, then floors."""
-    from bench_runtime import frame_bgr
 
     from edge.inference.runtime import Runtime
     from edge.inference.threads import auto_threads
@@ -173,7 +152,7 @@ def child(bundle_dir: Path, config: dict, threads: int, repeats: int) -> dict:
     floors["prefill_s"] = gemm_ops(shapes["text"], prefill_rows) / best_text / 1e9
     floors["head_s"] = gemm_ops(shapes["text"], HEAD_POSITIONS) / best_text / 1e9
     floors["vision_s"] = gemm_ops(shapes["vision"], patches) / best_vision / 1e9
-    floors["bandwidth_gbs"] = read_bandwidth_gbs(threads)
+    floors["bandwidth_gbs"] = read_bandwidth_gbs(threads, mb=1024)
     floors["decode_ms"] = (decoder_bytes + head_bytes) / floors["bandwidth_gbs"] / 1e6
     floors["decoder_gb"] = (decoder_bytes + head_bytes) / 1e9
     out["floors"] = floors
