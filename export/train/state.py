@@ -91,6 +91,19 @@ def warm_start(checkpoint: Path, out: Path, heads_first: int = 150, **config: An
     return out
 
 
+def _image_size(text: str) -> tuple[int, int]:
+    """"336x252" as (336, 252): WxH, both sides multiples of 28 (one merged image token)."""
+    from export.onnx_export import parse_image_size
+
+    try:
+        width, height = parse_image_size(text)
+    except ValueError as exc:
+        raise SystemExit(f"--image-size: {exc}") from None
+    if width < 28 or height < 28 or width % 28 or height % 28:
+        raise SystemExit(f"--image-size {text!r}: both sides must be multiples of 28 (>= 28)")
+    return width, height
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m export.train.state", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -102,11 +115,16 @@ def main(argv: list[str] | None = None) -> None:
     w.add_argument("out", type=Path)
     w.add_argument("--stages", choices=("final", "full"), default="final")
     w.add_argument("--heads-first", type=int, default=150, help="steps that train only the new heads")
+    w.add_argument("--image-size", default=None, metavar="WxH",
+                   help="a new model input size (multiples of 28; default: the checkpoint's run's)")
     args = parser.parse_args(argv)
     if args.command == "pack":
         print(f"packed {pack(args.run, args.dest)}")
     else:
-        out = warm_start(args.checkpoint, args.out, args.heads_first, stages=args.stages)
+        config: dict[str, Any] = {"stages": args.stages}
+        if args.image_size:
+            config["image_size"] = _image_size(args.image_size)
+        out = warm_start(args.checkpoint, args.out, args.heads_first, **config)
         print(f"wrote {out}; train it with `eyevla-export train --out {out} --resume --minutes M`")
 
 

@@ -217,6 +217,22 @@ def test_a_run_from_trained_weights_trains_its_heads_first_and_resumes_from_its_
     assert plot(resumed, tmp_path / "curve.png").stat().st_size > 1000
 
 
+def test_a_warm_start_can_move_to_a_new_model_input_size(tmp_path, trained):
+    from export.train import train
+    from export.train.state import main
+
+    checkpoint, _ = trained
+    with pytest.raises(SystemExit, match="multiples of 28"):
+        main(["warm", str(checkpoint), str(tmp_path / "bad"), "--image-size", "100x84"])
+    assert not (tmp_path / "bad").exists()
+    main(["warm", str(checkpoint), str(tmp_path / "w"), "--image-size", "112x84", "--heads-first", "0"])
+    lines: list[str] = []
+    log = train(_config(tmp_path / "w", steps=1, image_size=(224, 168)), resume=True, say=lines.append)
+    assert log["config"]["image_size"] == (112, 84)  # the run's own size, whatever the sitting is given
+    saved = json.loads((tmp_path / "w" / "train-log.json").read_text())
+    assert saved["config"]["image_size"] == [112, 84] and [e["step"] for e in saved["train"]] == [1]
+
+
 def test_the_in_run_completion_check_is_the_criterion_at_the_truth(curriculum):
     from edge.actions import Action
     from edge.sim.episodes import make_episode
