@@ -1,7 +1,9 @@
 """The learning curve: held-out IoU > 0.5 and CR@1 against samples seen, every run a `train-log.json`
 keeps (the runs it continued, under `history`, then its own sittings), one plot.
 
-`python -m export.train.curve RUN/train-log.json [--out docs/reference-model-curve.png]`.
+`python -m export.train.curve RUN/train-log.json [--also OTHER/train-log.json ...] [--out
+docs/reference-model-curve.png]`: `--also` adds the runs of other logs (e.g. a recipe compared side by
+side and not shipped), each run drawn once even where two logs share it in their history.
 
 Samples seen is the data position (train-split episodes drawn, the few skipped ones included), so a run
 continued from another's checkpoint goes on from where that one stopped. Older logs' evals carry only
@@ -45,15 +47,25 @@ def series(log: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
-def plot(log: dict[str, Any], path: Path, title: str | None = None) -> Path:
-    """Draw `log`'s curve to `path` (PNG)."""
+def compared(log: dict[str, Any], also: list[dict[str, Any]] | tuple[dict[str, Any], ...] = ()
+             ) -> list[dict[str, Any]]:
+    """`series(log)`, then the runs of each log in `also` that no earlier log holds (by name)."""
+    runs = series(log)
+    for other in also:
+        runs += [r for r in series(other) if r["name"] not in {seen["name"] for seen in runs}]
+    return runs
+
+
+def plot(log: dict[str, Any], path: Path, title: str | None = None,
+         also: list[dict[str, Any]] | tuple[dict[str, Any], ...] = ()) -> Path:
+    """Draw `log`'s curve, and the runs of the logs in `also` it does not hold, to `path` (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
-    for i, run in enumerate(series(log)):
+    for i, run in enumerate(compared(log, also)):
         colour = f"C{i}"
         ax.plot(run["samples"], run["iou50"], "o-", color=colour, ms=3,
                 label=f"{run['name']}: IoU>0.5 ({run['n']} held-out ep.)")
@@ -80,10 +92,12 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m export.train.curve", description=__doc__.split("\n")[0])
     parser.add_argument("log", type=Path, help="a run's train-log.json")
     parser.add_argument("--out", type=Path, default=Path("docs/reference-model-curve.png"))
+    parser.add_argument("--also", type=Path, action="append", default=[],
+                        help="another run's train-log.json to draw beside it (repeatable)")
     parser.add_argument("--title", default=None)
     args = parser.parse_args(argv)
-    log = json.loads(args.log.read_text(encoding="utf-8"))
-    print(f"wrote {plot(log, args.out, args.title)}")
+    log, *also = (json.loads(p.read_text(encoding="utf-8")) for p in (args.log, *args.also))
+    print(f"wrote {plot(log, args.out, args.title, also)}")
 
 
 if __name__ == "__main__":

@@ -233,6 +233,25 @@ def test_a_warm_start_can_move_to_a_new_model_input_size(tmp_path, trained):
     assert saved["config"]["image_size"] == [112, 84] and [e["step"] for e in saved["train"]] == [1]
 
 
+def test_the_curve_draws_a_compared_run_beside_the_shipped_one_and_shared_history_once(tmp_path):
+    from export.train.curve import compared, main, series
+
+    def run(name, start, hits):
+        return {"name": name, "train": [{"step": 1, "samples": start}],
+                "eval": [{"step": 1, "samples": start + 16 * i, "iou50": h, "cr1": h / 2, "n": 50}
+                         for i, h in enumerate(hits)]}
+
+    first = run("first", 0, [0.0, 0.1])
+    shipped = {"config": {"out": "shipped"}, "history": [first], **run("shipped", 100, [0.2, 0.4])}
+    compared_log = {"config": {"out": "compared"}, "history": [first], **run("compared", 100, [0.1, 0.2])}
+    for i, log in enumerate((shipped, compared_log)):
+        (tmp_path / f"{i}.json").write_text(json.dumps(log))
+    assert [r["name"] for r in series(shipped)] == ["first", "shipped"]
+    assert [r["name"] for r in compared(shipped, [compared_log])] == ["first", "shipped", "compared"]
+    main([str(tmp_path / "0.json"), "--also", str(tmp_path / "1.json"), "--out", str(tmp_path / "c.png")])
+    assert (tmp_path / "c.png").stat().st_size > 1000
+
+
 def test_the_in_run_completion_check_is_the_criterion_at_the_truth(curriculum):
     from edge.actions import Action
     from edge.sim.episodes import make_episode
