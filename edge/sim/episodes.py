@@ -62,9 +62,11 @@ class EpisodeSettings:
     `camera`: the truth camera; `noise`/`blur`: the virtual camera's sensor; `n_objects`,
     `scene_scale`: the generated scenes; `episodes_per_scene`: consecutive episodes that share one
     scene (scenes are the slow part to build); `start_pan`/`start_tilt`/`start_zoom`: the ranges start
-    poses are drawn from; `limits`: the mount's soft limits per axis, which the start pose and the truth
-    action's end pose stay inside; `min_visible`: the smallest share of the target's box inside the start
-    frame.
+    poses are drawn from (zoom: the widest, as the daemon's default `start_pose = "wide"` starts every
+    look; a model sees only the frame, so a start zoom it cannot see would make the same picture need
+    different actions: with the box known exactly, assuming the middle of 0..60 completes 46.5% of
+    looks); `limits`: the mount's soft limits per axis, which the start pose and the truth action's end
+    pose stay inside; `min_visible`: the smallest share of the target's box inside the start frame.
     """
 
     camera: CameraModel = dataclasses.field(default_factory=CameraModel)
@@ -75,7 +77,7 @@ class EpisodeSettings:
     episodes_per_scene: int = 4
     start_pan: tuple[float, float] = (-12.0, 12.0)
     start_tilt: tuple[float, float] = (-8.0, 8.0)
-    start_zoom: tuple[float, float] = (0.0, 60.0)
+    start_zoom: tuple[float, float] = (0.0, 0.0)
     limits: tuple[tuple[float, float], ...] = ((-170.0, 170.0), (-45.0, 45.0), (0.0, 900.0))
     min_visible: float = 0.3
     split: str = "eval"

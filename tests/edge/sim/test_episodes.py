@@ -53,6 +53,21 @@ def test_truth_is_the_virtual_cameras_box_and_the_geometrys_action():
     assert len({ep.scene_seed for ep in episodes}) == 24 // SETTINGS.episodes_per_scene
 
 
+def test_looks_start_wide_as_the_daemon_starts_them_so_the_frame_alone_determines_the_action():
+    import dataclasses
+
+    from edge.daemon.config import EdgeConfig
+
+    assert EdgeConfig().start_pose == "wide"  # every look starts at the widest zoom ...
+    episodes = list(make_episodes(1, 12, SETTINGS))
+    assert {ep.start_pose[2] for ep in episodes} == {0.0}  # ... and so do the episodes
+    assert len({ep.start_pose[:2] for ep in episodes}) == 12
+    # A start zoom the frame does not show: the same box needs another action, by up to a factor m(z0).
+    zoomed = make_episode(1, 0, dataclasses.replace(SETTINGS, start_zoom=(60.0, 60.0)))
+    blind = bbox_to_action(zoomed.truth_box, zoomed.camera, (*zoomed.start_pose[:2], 0.0))
+    assert abs(blind.pan_deg) > 1.3 * abs(zoomed.truth_action.pan_deg)
+
+
 @pytest.mark.parametrize("spec, words", [
     ("sim:generate?seed=3", "drop seed="),
     ("sim:scene.png", "generated scenes"),
