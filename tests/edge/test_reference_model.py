@@ -20,16 +20,17 @@ from edge.inference.runtime import Runtime
 
 ROOT = Path(__file__).resolve().parents[2]
 CHECKPOINT = ROOT / "export" / "reference_checkpoint"
-# On these 20 episodes (deterministic for a given bundle) the shipped bundle (the run continued to step
-# 1667, 7-bit int8) measured IoU > 0.5 on 15%, mean IoU 0.136 and tilt MAE 9.9°; the one before it
-# 20%, 0.156 and 7.9° here (docs/reference-model.md has the 200-episode table, where the new one is
-# better on IoU > 0.5, mean IoU and CR@1 and 0.8° worse on tilt); an early checkpoint of another run that
-# did not ground yet (run D, step ~900) measured tilt MAE 11.3° on them, and 0% IoU > 0.5 with mean IoU
-# 0.015 on the first 10. The bounds sit just outside today's: one episode of IoU > 0.5, mean IoU
-# 0.11 (19% under), tilt 10.8° (9% over).
-FLOOR_IOU_HIT = 0.10
-FLOOR_IOU_MEAN = 0.11
-CEILING_TILT_MAE = 10.8
+# On these 20 episodes (deterministic for a given bundle; looks start wide, zoom 0) the shipped bundle
+# (run J's last step, 7-bit int8) measured IoU > 0.5 on 35%, mean IoU 0.347, tilt MAE 4.34° and CR@1
+# 20% (docs/reference-model.md has the 200-episode table: 41.0%, 0.370, 4.30°, 32.0%). The bundle it
+# replaced measured 2.5% IoU > 0.5 and CR@1 1.0% on 200 such episodes, and an early checkpoint that did
+# not ground yet (run D, step ~900) 0% IoU > 0.5 with mean IoU 0.015 on the first 10. The bounds sit
+# just outside today's: one episode fewer for IoU > 0.5 and CR@1, mean IoU 0.31 (11% under), tilt
+# 4.8° (11% over).
+FLOOR_IOU_HIT = 0.30
+FLOOR_IOU_MEAN = 0.31
+FLOOR_CR_FIRST = 0.15
+CEILING_TILT_MAE = 4.8
 
 
 def test_reference_resolves_to_the_packaged_bundle_and_its_hashes_check():
@@ -60,6 +61,7 @@ def test_a_quick_eval_of_the_reference_model_stays_above_the_floor():
     assert summary["iou_hit"] >= FLOOR_IOU_HIT, summary
     assert summary["iou_mean"] >= FLOOR_IOU_MEAN, summary
     assert summary["mae"]["tilt"] <= CEILING_TILT_MAE, summary
+    assert summary["cr_first"] >= FLOOR_CR_FIRST, summary
 
 
 def test_eval_defaults_to_the_reference_model_and_its_camera():
