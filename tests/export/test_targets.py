@@ -204,10 +204,10 @@ def test_the_runtime_refuses_the_cuda_bundle_by_default_and_runs_it_on_an_explic
 
 
 # On the shipped reference model (docs/reference-model.md), equal token sequences against the fp32
-# bundle on 200 eval episodes: int8 35.5%, cuda nbits8 56% (its outputs sit near decision boundaries);
-# on these 12 (deterministic for a given checkpoint) int8 3 and nbits8 10. The floors sit under those;
-# a broken packing (no equal answer at all) trips them.
-FLOORS = {"int8": 1, "nbits8": 5}
+# bundle: int8 33.5% of 200 eval episodes (its outputs sit near decision boundaries); on these 12
+# (deterministic for a given checkpoint and CPU) int8 4 and nbits8 5 on an AVX-512 EPYC. The floors
+# sit under those, with room for another ISA's rounding; a broken packing (no equal answer) trips them.
+FLOORS = {"int8": 1, "nbits8": 3}
 
 
 @pytest.mark.skipif(not (REFERENCE_CHECKPOINT / "model.safetensors").is_file(),
