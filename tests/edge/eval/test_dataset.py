@@ -78,7 +78,9 @@ def test_labelled_looks_become_samples_that_read_back_through_the_grammar(daemon
         camera = CameraModel.from_dict(s["camera_model"])
         after = predict_bbox(box, parsed.action, camera, tuple(s["start_pose"].values()))
         assert max(completion(after, 640, 480).centre_offset) < COMPLETION_CENTRE_TOLERANCE / 2
-        assert s["geometry_clamped"] == []
+        # pan/tilt never clamp here (centred above); the zoom may, for a box small enough to need more
+        # than the codec's range (the shipped model's box of the confirmed look is one)
+        assert set(s["geometry_clamped"]) <= {"zoom"}
 
     # --include-unconfirmed adds the unlabelled look with the model's box; a rejected look stays out
     assert run(main, ["label", str(rec), "--look", ids[0], "--reject"]).exit_code == 0
