@@ -52,7 +52,8 @@ def compared(log: dict[str, Any], also: list[dict[str, Any]] | tuple[dict[str, A
     """`series(log)`, then the runs of each log in `also` that no earlier log holds (by name)."""
     runs = series(log)
     for other in also:
-        runs += [r for r in series(other) if r["name"] not in {seen["name"] for seen in runs}]
+        drawn = {run["name"] for run in runs}
+        runs += [run for run in series(other) if run["name"] not in drawn]
     return runs
 
 

@@ -92,15 +92,15 @@ def warm_start(checkpoint: Path, out: Path, heads_first: int = 150, **config: An
 
 
 def _image_size(text: str) -> tuple[int, int]:
-    """"336x252" as (336, 252): WxH, both sides multiples of 28 (one merged image token)."""
+    """"336x252" as (336, 252), checked as the runtime's preprocessing checks a model input size."""
+    from edge.inference.preprocess import ImageSettings
     from export.onnx_export import parse_image_size
 
     try:
         width, height = parse_image_size(text)
+        ImageSettings(width=width, height=height)
     except ValueError as exc:
-        raise SystemExit(f"--image-size: {exc}") from None
-    if width < 28 or height < 28 or width % 28 or height % 28:
-        raise SystemExit(f"--image-size {text!r}: both sides must be multiples of 28 (>= 28)")
+        raise SystemExit(f"--image-size {text!r}: {exc}") from None
     return width, height
 
 

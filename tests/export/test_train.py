@@ -222,12 +222,11 @@ def test_a_warm_start_can_move_to_a_new_model_input_size(tmp_path, trained):
     from export.train.state import main
 
     checkpoint, _ = trained
-    with pytest.raises(SystemExit, match="multiples of 28"):
+    with pytest.raises(SystemExit, match="multiple of 28"):
         main(["warm", str(checkpoint), str(tmp_path / "bad"), "--image-size", "100x84"])
     assert not (tmp_path / "bad").exists()
     main(["warm", str(checkpoint), str(tmp_path / "w"), "--image-size", "112x84", "--heads-first", "0"])
-    lines: list[str] = []
-    log = train(_config(tmp_path / "w", steps=1, image_size=(224, 168)), resume=True, say=lines.append)
+    log = train(_config(tmp_path / "w", steps=1, image_size=(224, 168)), resume=True, say=lambda _line: None)
     assert log["config"]["image_size"] == (112, 84)  # the run's own size, whatever the sitting is given
     saved = json.loads((tmp_path / "w" / "train-log.json").read_text())
     assert saved["config"]["image_size"] == [112, 84] and [e["step"] for e in saved["train"]] == [1]
