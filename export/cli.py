@@ -279,10 +279,14 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
 @click.option("--dataset-share", type=click.FloatRange(0, 1, min_open=True), default=None,
               help="The share of each batch drawn from --dataset (1: the recorded looks alone)  "
                    "[default: 0.25; a resumed run keeps its own]")
+@click.option("--relook-share", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="The share of episodes that are a second look: started where a wide first look at the "
+                   "target ended, off by an error (what --max-looks looks at); the held-out eval stays "
+                   "first looks. Set per sitting.")
 def train_command(out: str, steps: int | None, minutes: float | None, device: str, resume: bool, seed: int,
                   size: str, batch: int, lr: float, aux: str, aux_layer: int | None, digit_weight: float,
                   eval_count: int, eval_minutes: float, checkpoint_minutes: float, threads: int,
-                  datasets: tuple[str, ...], dataset_share: float | None) -> None:
+                  datasets: tuple[str, ...], dataset_share: float | None, relook_share: float) -> None:
     """Train a small EyeVLA (Qwen2.5-VL architecture) from scratch on virtual-camera episodes, and on
     recorded looks (--dataset)."""
     require_build_side("train")
@@ -291,7 +295,7 @@ def train_command(out: str, steps: int | None, minutes: float | None, device: st
     cfg = TrainConfig(out=out, steps=steps, minutes=minutes, device=device, seed=seed, size=size, batch=batch,
                       lr=lr, aux=aux, aux_layer=aux_layer, digit_weight=digit_weight, eval_count=eval_count,
                       eval_s=eval_minutes * 60, checkpoint_s=checkpoint_minutes * 60, threads=threads,
-                      datasets=datasets, dataset_share=dataset_share)
+                      datasets=datasets, dataset_share=dataset_share, relook_share=relook_share)
     try:
         train(cfg, resume=resume, say=click.echo)
     except (TrainError, ValueError, OSError) as exc:

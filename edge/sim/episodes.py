@@ -49,6 +49,12 @@ SPLIT_SCENE_SEEDS: dict[str, tuple[int, int]] = {"eval": (0, 1 << 31), "train": 
 _SPLIT_TAG = {"eval": 0x45564C, "train": 0x54524E}  # mixed into every random stream of the split
 _CAMERA_KEYS = {"hfov", "vfov", "w", "h", "units_per_x", "zoom_max", "cx", "cy"}
 _ATTEMPTS = 200
+# A re-look's start: the first look's truth end pose, off by up to these: the magnification by a factor
+# exp(+-zoom), pan and tilt by a share of the field of view there. Each error is u * |u| * the bound (u
+# uniform in -1..1), so small errors, whose looks already meet the criterion, are the likeliest; the
+# codec only zooms in, so a start zoomed past what the target allows is drawn again.
+RELOOK_ERROR = {"zoom": 0.7, "pan": 0.3, "tilt": 0.3}
+_RELOOK_ATTEMPTS = 20
 
 
 class EpisodeError(ValueError):
@@ -82,6 +88,7 @@ class EpisodeSettings:
     min_visible: float = 0.3
     split: str = "eval"
     flavour: str = "textured"  # the generated scenes' flavour (edge.sim.scene.FLAVOURS)
+    relook_share: float = 0.0
 
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
@@ -94,6 +101,8 @@ class EpisodeSettings:
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise EpisodeError(f"{name} = {(lo, hi)} must be a finite range (min <= max)")
+        if not 0.0 <= self.relook_share <= 1.0:
+            raise EpisodeError(f"relook_share = {self.relook_share} must lie in [0, 1]")
         if self.flavour not in FLAVOURS:
             raise EpisodeError(f"flavour {self.flavour!r} is unknown; use one of {FLAVOURS}")
         if len(self.limits) != 3 or any(lo > hi for lo, hi in self.limits):
@@ -205,6 +214,11 @@ def make_episode(seed: int, index: int, settings: EpisodeSettings | None = None)
         if choices:
             label, box, share, action = choices[int(rng.integers(len(choices)))]
             template = INSTRUCTION_TEMPLATES[int(rng.integers(len(INSTRUCTION_TEMPLATES)))]
+            # Its own stream, so relook_share = 0 leaves every episode as it was.
+            second = np.random.default_rng([_SPLIT_TAG[split], int(seed), int(index), 2])
+            if settings.relook_share and second.random() < settings.relook_share:
+                start, box, share, action = (_relook_start(camera, start, label, action, settings, second)
+                                             or (start, box, share, action))
             return Episode(split, int(seed), int(index), scene, settings, start, label, template, box,
                            share, action)
     raise EpisodeError(f"no completable target from {_ATTEMPTS} start poses in scene {scene}; widen "
@@ -249,23 +263,57 @@ def _completable_targets(camera: VirtualPTZCamera, start: Pose,
                          settings: EpisodeSettings) -> list[tuple[str, BBox, float, Action]]:
     """The objects visible enough from `start` whose truth action the codec and the limits allow and
     that meets the completion criterion when executed (at the truth)."""
-    cm = settings.camera
     out = []
     for label, box in camera.targets(start).items():
-        if box is None:
-            continue
-        share = _visible_share(box, cm.width_px, cm.height_px)
-        if share < settings.min_visible:
-            continue
-        try:
-            action = bbox_to_action(box, cm, start)
-        except ValueError:
-            continue
-        if DEFAULT_VOCABULARY.clamp(action) != action:
-            continue
-        end = (start[0] + action.pan_deg, start[1] + action.tilt_deg, start[2] + action.zoom_units)
-        if any(not lo <= v <= hi for v, (lo, hi) in zip(end, settings.limits, strict=True)):
-            continue
-        if camera.score(label, pose=end).ok:
-            out.append((label, box, share, action))
+        found = _completable(camera, start, label, box, settings)
+        if found is not None:
+            out.append((label, box, *found))
     return out
+
+
+def _completable(camera: VirtualPTZCamera, start: Pose, label: str, box: BBox | None,
+                 settings: EpisodeSettings) -> tuple[float, Action] | None:
+    """(visible share, truth action) of `label` seen at `box` from `start`, or None where it is not
+    visible enough, its action is outside the codec or the limits, or executing it misses the criterion."""
+    cm = settings.camera
+    if box is None:
+        return None
+    share = _visible_share(box, cm.width_px, cm.height_px)
+    if share < settings.min_visible:
+        return None
+    try:
+        action = bbox_to_action(box, cm, start)
+    except ValueError:
+        return None
+    if DEFAULT_VOCABULARY.clamp(action) != action:
+        return None
+    end = (start[0] + action.pan_deg, start[1] + action.tilt_deg, start[2] + action.zoom_units)
+    if any(not lo <= v <= hi for v, (lo, hi) in zip(end, settings.limits, strict=True)):
+        return None
+    return (share, action) if camera.score(label, pose=end).ok else None
+
+
+def _relook_start(camera: VirtualPTZCamera, first: Pose, label: str, first_action: Action,
+                  settings: EpisodeSettings, rng: np.random.Generator
+                  ) -> tuple[Pose, BBox, float, Action] | None:
+    """A second look at `label`: (start pose, box, visible share, truth action) from where the first
+    look from `first` ended, off by an error drawn within RELOOK_ERROR; None when no draw of
+    _RELOOK_ATTEMPTS keeps the target completable (the episode then stays a first look)."""
+    cm = settings.camera
+    (pan_lo, pan_hi), (tilt_lo, tilt_hi), (zoom_lo, zoom_hi) = settings.limits
+    zoom_lo, zoom_hi = max(zoom_lo, 0.0), min(zoom_hi, cm.zoom_max_units)
+    end_zoom = min(max(first[2] + first_action.zoom_units, zoom_lo), zoom_hi)
+    for _attempt in range(_RELOOK_ATTEMPTS):
+        u = rng.uniform(-1.0, 1.0, 3)
+        err = u * np.abs(u) * [RELOOK_ERROR["zoom"], RELOOK_ERROR["pan"], RELOOK_ERROR["tilt"]]
+        m = cm.magnification(end_zoom) * math.exp(err[0])
+        zoom = min(max(cm.zoom_units_for(min(max(m, 1.0), cm.magnification_max)), zoom_lo), zoom_hi)
+        pan = first[0] + first_action.pan_deg + err[1] * cm.hfov_deg_at(zoom)
+        tilt = first[1] + first_action.tilt_deg + err[2] * cm.vfov_deg_at(zoom)
+        pose = (round(min(max(pan, pan_lo), pan_hi), 2), round(min(max(tilt, tilt_lo), tilt_hi), 2),
+                round(zoom, 1))
+        box = camera.targets(pose)[label]
+        found = _completable(camera, pose, label, box, settings)
+        if found is not None:
+            return (pose, box, *found)  # type: ignore[return-value]
+    return None

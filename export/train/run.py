@@ -24,6 +24,7 @@ from a shipped checkpoint (`export.train.state.warm_start`) keeps that checkpoin
 from __future__ import annotations
 
 import copy
+import dataclasses
 import datetime
 import json
 import math
@@ -122,6 +123,7 @@ class TrainConfig:
     stages: str = "full"  # the curriculum: "full" (DEFAULT_STAGES) or "final" (the eval task throughout)
     datasets: tuple[str, ...] = ()  # `eyevla-edge dataset` directories (export.train.recorded)
     dataset_share: float | None = None  # the share of each batch drawn from them (None: 0.25)
+    relook_share: float = 0.0  # the share of second-look episodes (EpisodeSettings.relook_share)
 
     def check(self) -> None:
         if self.steps is None and self.minutes is None:
@@ -139,6 +141,8 @@ class TrainConfig:
         if self.dataset_share is not None and not self.datasets:
             raise TrainError("--dataset-share is the share of recorded looks in a batch: give --dataset DIR "
                              "too")
+        if not 0 <= self.relook_share <= 1:
+            raise TrainError(f"--relook-share ({self.relook_share}) must lie in [0, 1]")
         if self.dataset_share is not None and not 0 < self.dataset_share <= 1:
             raise TrainError(f"--dataset-share ({self.dataset_share}) must lie in (0, 1]; 1: the recorded "
                              f"looks alone")
@@ -398,7 +402,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     fingerprints = [d.fingerprint() for d in datasets]
     out.mkdir(parents=True, exist_ok=True)
     model.to(cfg.device).train()
-    curriculum = Curriculum(default_settings(cfg.camera_spec), STAGES[cfg.stages])
+    base = dataclasses.replace(default_settings(cfg.camera_spec), relook_share=cfg.relook_share)
+    curriculum = Curriculum(base, STAGES[cfg.stages])
     hidden = model.config.text_config.hidden_size
     head = aux_heads(cfg.aux, hidden, len(LABELS), encoder.grid)
     if head is not None and state is not None and state.get("head") is not None:
@@ -442,7 +447,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
                                position=int((state or {}).get("dataset_position", 0))) if datasets else None)
     if recorded is not None:
         log["runs"][-1]["start_recorded"] = recorded.position
-    held_out = (eval_samples(encoder, curriculum.final, cfg.eval_count, seed=cfg.seed)
+    # The held-out task is the paper's single look from wide, whatever share of second looks trains.
+    held_out = (eval_samples(encoder, dataclasses.replace(curriculum.final, relook_share=0.0), cfg.eval_count,
+                             seed=cfg.seed)
                 if cfg.eval_count else [])
     pad_id, image_pad = int(tokenizer.pad_token_id), encoder.token_ids["<|image_pad|>"]
     weights = None
@@ -585,7 +592,8 @@ def sitting(cfg: TrainConfig, step: int, samples: int, elapsed_s: float) -> dict
     return {"started_utc": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
             "cpu": cpu_name(), "threads": cfg.threads, "device": cfg.device, "torch": torch.__version__,
             "batch": cfg.batch, "lr": cfg.lr, "minutes": cfg.minutes, "stages": cfg.stages,
-            "start_step": step, "start_samples": samples, "start_elapsed_s": round(elapsed_s, 1)}
+            "relook_share": cfg.relook_share, "start_step": step, "start_samples": samples,
+            "start_elapsed_s": round(elapsed_s, 1)}
 
 
 def _progress_at_start(state: dict[str, Any] | None, cfg: TrainConfig) -> float:

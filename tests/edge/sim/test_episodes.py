@@ -68,6 +68,38 @@ def test_looks_start_wide_as_the_daemon_starts_them_so_the_frame_alone_determine
     assert abs(blind.pan_deg) > 1.3 * abs(zoomed.truth_action.pan_deg)
 
 
+def test_relook_episodes_start_where_the_first_look_at_the_same_target_ended_off_by_an_error():
+    import dataclasses
+
+    from edge.geometry import completion
+
+    relooks = dataclasses.replace(SETTINGS, relook_share=1.0)
+    pairs = [(make_episode(2, i, SETTINGS), make_episode(2, i, relooks)) for i in range(24)]
+    second = [(a, b) for a, b in pairs if b.start_pose != a.start_pose]
+    assert len(second) >= 20  # a draw that keeps no completable target leaves the first look
+    met = 0
+    for first, again in second:
+        assert (again.scene_seed, again.label, again.instruction) == (first.scene_seed, first.label,
+                                                                      first.instruction)
+        end = [s + a for s, a in zip(first.start_pose, first.truth_action.as_dict().values(), strict=True)]
+        cm = again.camera
+        assert again.start_pose[2] > 0.0  # zoomed in, near where the first look ended
+        assert abs(again.start_pose[0] - end[0]) <= 0.3 * cm.hfov_deg_at(again.start_pose[2]) + 0.01
+        assert abs(again.start_pose[1] - end[1]) <= 0.3 * cm.vfov_deg_at(again.start_pose[2]) + 0.01
+        # The truth is the correction from there, and it completes the look.
+        cam = again.open_camera()
+        assert cam.targets(again.start_pose)[again.label] == again.truth_box
+        assert again.truth_action == bbox_to_action(again.truth_box, cm, again.start_pose)
+        moved = [s + a for s, a in zip(again.start_pose, again.truth_action.as_dict().values(), strict=True)]
+        assert cam.score(again.label, pose=moved).ok
+        met += completion(again.truth_box, cm.width_px, cm.height_px).ok
+    assert 0 < met < len(second)  # some already meet the criterion (the re-look's stop), most do not
+    # The share draws from its own stream: without re-looks every episode is as it was.
+    assert make_episode(2, 3, dataclasses.replace(SETTINGS, relook_share=0.0)) == pairs[3][0]
+    half = dataclasses.replace(SETTINGS, relook_share=0.5)
+    assert 4 <= sum(make_episode(2, i, half).start_pose[2] > 0 for i in range(24)) <= 20
+
+
 @pytest.mark.parametrize("spec, words", [
     ("sim:generate?seed=3", "drop seed="),
     ("sim:scene.png", "generated scenes"),
@@ -83,5 +115,7 @@ def test_bad_settings_are_refused():
         EpisodeSettings(split="test")
     with pytest.raises(EpisodeError, match="start_pan"):
         EpisodeSettings(start_pan=(5.0, -5.0))
+    with pytest.raises(EpisodeError, match="relook_share"):
+        EpisodeSettings(relook_share=1.5)
     with pytest.raises(EpisodeError, match="no completable target"):
         make_episode(0, 0, EpisodeSettings(start_pan=(160.0, 160.0), start_tilt=(40.0, 40.0)))
