@@ -21,16 +21,18 @@ from edge.inference.runtime import Runtime
 ROOT = Path(__file__).resolve().parents[2]
 CHECKPOINT = ROOT / "export" / "reference_checkpoint"
 # On these 20 episodes (deterministic for a given bundle; looks start wide, zoom 0) the shipped bundle
-# (run J's last step, 7-bit int8) measured IoU > 0.5 on 35%, mean IoU 0.347, tilt MAE 4.34° and CR@1
-# 20% (docs/reference-model.md has the 200-episode table: 41.0%, 0.370, 4.30°, 32.0%). The bundle it
-# replaced measured 2.5% IoU > 0.5 and CR@1 1.0% on 200 such episodes, and an early checkpoint that did
-# not ground yet (run D, step ~900) 0% IoU > 0.5 with mean IoU 0.015 on the first 10. The bounds sit
-# just outside today's: one episode fewer for IoU > 0.5 and CR@1, mean IoU 0.31 (11% under), tilt
-# 4.8° (11% over).
-FLOOR_IOU_HIT = 0.30
+# (run L's last step, 7-bit int8) measured IoU > 0.5 on 40%, mean IoU 0.334, tilt MAE 8.21° and CR@1
+# 20%; with up to 3 looks CR@3 40% (docs/reference-model.md has the 200-episode table: 51.5%, 3.61°,
+# CR@1 40.5%, CR@3 57.5%). Tilt on 20 episodes is one far miss's figure (200 episodes: 3.61°, against
+# the bundle before's 4.30°). The bundle before L measured CR@3 0.0% on 200 episodes (a second look
+# undid the first), and an early checkpoint that did not ground yet (run D, step ~900) 0% IoU > 0.5
+# with mean IoU 0.015 on the first 10. The bounds sit just outside today's: one episode fewer for
+# IoU > 0.5, CR@1 and CR@3, mean IoU 0.31 (7% under), tilt 9.0° (10% over).
+FLOOR_IOU_HIT = 0.35
 FLOOR_IOU_MEAN = 0.31
 FLOOR_CR_FIRST = 0.15
-CEILING_TILT_MAE = 4.8
+FLOOR_CR_RELOOK = 0.35
+CEILING_TILT_MAE = 9.0
 
 
 def test_reference_resolves_to_the_packaged_bundle_and_its_hashes_check():
@@ -62,6 +64,16 @@ def test_a_quick_eval_of_the_reference_model_stays_above_the_floor():
     assert summary["iou_mean"] >= FLOOR_IOU_MEAN, summary
     assert summary["mae"]["tilt"] <= CEILING_TILT_MAE, summary
     assert summary["cr_first"] >= FLOOR_CR_FIRST, summary
+
+
+def test_looking_again_completes_more_looks_than_one_look():
+    runtime = Runtime.load(resolve_bundle("reference"), threads=1, spin=False)
+    options = EvalOptions(episodes=20, seed=0, camera_spec=REFERENCE_CAMERA_SPEC, max_looks=3)
+    with Rig(runtime, options) as rig:
+        summary = summarise(rig.run())
+    # A second look starts zoomed in; the model's own box there stops the sequence once it is met.
+    assert summary["cr"] >= FLOOR_CR_RELOOK and summary["cr"] > summary["cr_first"], summary
+    assert summary["looks_mean"] < 3.0, summary
 
 
 def test_eval_defaults_to_the_reference_model_and_its_camera():
