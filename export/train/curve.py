@@ -9,6 +9,8 @@ Samples seen is the data position (train-split episodes drawn, the few skipped o
 continued from another's checkpoint goes on from where that one stopped. Older logs' evals carry only
 their step; their samples are read off the nearest logged step. CR@1 is the in-run eval's (the decoded
 action applied to the start pose, `export.train.run.completes`); runs logged before it have none.
+
+`plot_loss` draws one run's loss.png as it trains: the losses by step, held-out IoU > 0.5 beside them.
 """
 
 from __future__ import annotations
@@ -83,6 +85,39 @@ def plot(log: dict[str, Any], path: Path, title: str | None = None,
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
     ax.set_title(title or "reference model: held-out IoU > 0.5 and CR@1 by samples seen", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+_NOT_LOSSES = ("step", "samples", "recorded", "lr", "elapsed_s", "stage", "text")
+
+
+def plot_loss(path: Path, log: dict[str, Any]) -> Path | None:
+    """`path` (a run's loss.png): training loss (and the auxiliary parts) by step; the held-out IoU > 0.5
+    on a second axis."""
+    entries = log["train"]
+    if not entries:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    steps = [e["step"] for e in entries]
+    ax.plot(steps, [e["text"] for e in entries], label="answer loss")
+    for part in [k for k in entries[-1] if k not in _NOT_LOSSES]:
+        ax.plot(steps, [e.get(part, float("nan")) for e in entries], label=f"{part} loss", lw=0.8)
+    ax.set_xlabel("step"), ax.set_ylabel("loss"), ax.set_yscale("log"), ax.grid(alpha=0.3)
+    if log["eval"]:
+        ax2 = ax.twinx()
+        ax2.plot([e["step"] for e in log["eval"]], [e["iou50"] for e in log["eval"]], "o-", color="C3",
+                 label="held-out IoU>0.5")
+        ax2.set_ylim(0, 1), ax2.set_ylabel("held-out share")
+        ax2.legend(loc="upper center")
+    ax.legend(loc="upper right")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

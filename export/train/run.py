@@ -52,6 +52,7 @@ from export.train.auxiliary import (
     pointer_loss,
     retrieval_layer,
 )
+from export.train.curve import plot_loss
 from export.train.data import (
     DEFAULT_CAMERA_SPEC,
     DEFAULT_IMAGE_SIZE,
@@ -141,8 +142,6 @@ class TrainConfig:
         if self.dataset_share is not None and not self.datasets:
             raise TrainError("--dataset-share is the share of recorded looks in a batch: give --dataset DIR "
                              "too")
-        if not 0 <= self.relook_share <= 1:
-            raise TrainError(f"--relook-share ({self.relook_share}) must lie in [0, 1]")
         if self.dataset_share is not None and not 0 < self.dataset_share <= 1:
             raise TrainError(f"--dataset-share ({self.dataset_share}) must lie in (0, 1]; 1: the recorded "
                              f"looks alone")
@@ -293,38 +292,6 @@ def _write_log(out: Path, log: dict[str, Any]) -> None:
     tmp = out / (LOG_FILE + ".tmp")
     tmp.write_text(json.dumps(log, indent=1) + "\n", encoding="utf-8")
     tmp.replace(out / LOG_FILE)
-
-
-_NOT_LOSSES = ("step", "samples", "recorded", "lr", "elapsed_s", "stage", "text")
-
-
-def plot_loss(out: Path, log: dict[str, Any]) -> Path | None:
-    """loss.png: training loss (and the auxiliary parts) by step; the held-out IoU > 0.5 on a second axis."""
-    entries = log["train"]
-    if not entries:
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
-    steps = [e["step"] for e in entries]
-    ax.plot(steps, [e["text"] for e in entries], label="answer loss")
-    for part in [k for k in entries[-1] if k not in _NOT_LOSSES]:
-        ax.plot(steps, [e.get(part, float("nan")) for e in entries], label=f"{part} loss", lw=0.8)
-    ax.set_xlabel("step"), ax.set_ylabel("loss"), ax.set_yscale("log"), ax.grid(alpha=0.3)
-    if log["eval"]:
-        ax2 = ax.twinx()
-        ax2.plot([e["step"] for e in log["eval"]], [e["iou50"] for e in log["eval"]], "o-", color="C3",
-                 label="held-out IoU>0.5")
-        ax2.set_ylim(0, 1), ax2.set_ylabel("held-out share")
-        ax2.legend(loc="upper center")
-    ax.legend(loc="upper right")
-    fig.tight_layout()
-    fig.savefig(out / PLOT_FILE)
-    plt.close(fig)
-    return out / PLOT_FILE
 
 
 def _merit(result: dict[str, Any]) -> tuple[float, float]:
@@ -485,7 +452,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
             log["runs"][-1]["end_recorded"] = recorded.position
         save(out, model, tokenizer, out / "preprocessor_config.json", state)
         _write_log(out, log)
-        plot_loss(out, log)
+        plot_loss(out / PLOT_FILE, log)
 
     def run_eval() -> None:
         if not held_out:
