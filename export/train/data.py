@@ -271,8 +271,9 @@ class SampleStream:
 
 def eval_samples(encoder: SampleEncoder, settings: EpisodeSettings, count: int,
                  seed: int = 0) -> list[Sample]:
-    """`count` held-out samples: episodes 0..count-1 of the EVAL split with `settings`."""
-    held_out = dataclasses.replace(settings, split="eval")
+    """`count` held-out samples: episodes 0..count-1 of the EVAL split with `settings`, always first looks
+    from wide (the paper's task), whatever share of second looks the training settings have."""
+    held_out = dataclasses.replace(settings, split="eval", relook_share=0.0)
     out, index = [], 0
     while len(out) < count:
         episode = _episode_or_none(seed, index, held_out)

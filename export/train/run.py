@@ -414,9 +414,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
                                position=int((state or {}).get("dataset_position", 0))) if datasets else None)
     if recorded is not None:
         log["runs"][-1]["start_recorded"] = recorded.position
-    # The held-out task is the paper's single look from wide, whatever share of second looks trains.
-    held_out = (eval_samples(encoder, dataclasses.replace(curriculum.final, relook_share=0.0), cfg.eval_count,
-                             seed=cfg.seed)
+    held_out = (eval_samples(encoder, curriculum.final, cfg.eval_count, seed=cfg.seed)
                 if cfg.eval_count else [])
     pad_id, image_pad = int(tokenizer.pad_token_id), encoder.token_ids["<|image_pad|>"]
     weights = None

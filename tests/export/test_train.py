@@ -285,25 +285,20 @@ def test_a_sitting_may_train_on_second_looks_while_its_held_out_eval_stays_first
 
     out = tmp_path / "ckpt"
     shutil.copytree(trained[0], out)
-    made, held_out = [], []
-    episode_or_none, eval_samples = data._episode_or_none, data.eval_samples
+    made = []
+    episode_or_none = data._episode_or_none
 
     def record(seed, index, settings):
         episode = episode_or_none(seed, index, settings)
         made.append(episode)
         return episode
 
-    def record_eval(encoder, settings, count, seed=0):
-        held_out.append(settings.relook_share)
-        return eval_samples(encoder, settings, count, seed)
-
     monkeypatch.setattr(data, "_episode_or_none", record)
-    monkeypatch.setattr("export.train.run.eval_samples", record_eval)
     log = train(_config(out, steps=6, eval_count=2, relook_share=1.0), resume=True, say=lambda _line: None)
     trained_on = [e for e in made if e is not None and e.split == "train"]
     assert len(trained_on) >= 4 and sum(e.start_pose[2] > 0 for e in trained_on) >= len(trained_on) - 1
-    assert all(e.start_pose[2] == 0 for e in made if e is not None and e.split == "eval")
-    assert held_out == [0.0]  # the held-out task is the paper's look from wide
+    held_out = [e for e in made if e is not None and e.split == "eval"]
+    assert len(held_out) == 2 and all(e.start_pose[2] == 0 for e in held_out)  # the paper's look from wide
     assert log["runs"][-1]["relook_share"] == 1.0 and log["runs"][0].get("relook_share", 0.0) == 0.0
     bad = CliRunner().invoke(__import__("export.cli", fromlist=["main"]).main,
                              ["train", "--out", str(tmp_path / "n"), "--steps", "1", "--relook-share", "2"])
