@@ -94,11 +94,14 @@ def test_the_checkpoint_rebuilds_into_the_shipped_weights_and_exports_exactly(tm
     manifest = json.loads((reference_bundle_dir() / "manifest.json").read_text())
     size = parse_image_size(f"{manifest['image']['width']}x{manifest['image']['height']}")
     out = tmp_path / "rebuilt"
-    build_bundle_streamed(CHECKPOINT, out, weights="int8", image_size=size)
-    shipped = json.loads((reference_bundle_dir() / "manifest.json").read_text())["files"]
+    # in the format the shipping rule picked (scripts/ship-reference-model, export/format_choice.py)
+    build_bundle_streamed(CHECKPOINT, out, weights=manifest["quantization"]["weight_format"], image_size=size)
+    shipped = manifest["files"]
     rebuilt = json.loads((out / "manifest.json").read_text())["files"]
-    for name in ("decoder.onnx.data", "embed.onnx.data", "lm_head.int8.npy", "tokenizer.json"):
-        assert shipped[name] == rebuilt[name], name  # the shipped weights are this checkpoint's
+    weights = [n for n in shipped if n.endswith((".onnx.data", ".npy")) and n != "vision.onnx.data"]
+    assert "decoder.onnx.data" in weights and "embed.onnx.data" in weights
+    for name in (*weights, "tokenizer.json"):
+        assert shipped[name] == rebuilt.get(name), name  # the shipped weights are this checkpoint's
     # The export path is exact in fp32 (int8's agreement with transformers is the model card's table).
     exact = tmp_path / "fp32"
     build_bundle_streamed(CHECKPOINT, exact, weights="fp32", image_size=size)
