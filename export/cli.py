@@ -263,6 +263,8 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
               help="dense: the LM layer whose retrieval is supervised  [default: the middle one]")
 @click.option("--digit-weight", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
               help="Weight of the digit tokens (box coordinates) in the answer loss.")
+@click.option("--action-weight", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
+              help="Weight of the action tokens (pan/tilt/zoom coins, start and end) in the answer loss.")
 @click.option("--eval-count", type=click.IntRange(0), default=50, show_default=True,
               help="Held-out eval-split episodes per evaluation (0: none).")
 @click.option("--eval-minutes", type=float, default=5.0, show_default=True, help="Minutes between evals.")
@@ -285,15 +287,17 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
                    "first looks. Set per sitting.")
 def train_command(out: str, steps: int | None, minutes: float | None, device: str, resume: bool, seed: int,
                   size: str, batch: int, lr: float, aux: str, aux_layer: int | None, digit_weight: float,
-                  eval_count: int, eval_minutes: float, checkpoint_minutes: float, threads: int,
-                  datasets: tuple[str, ...], dataset_share: float | None, relook_share: float) -> None:
+                  action_weight: float, eval_count: int, eval_minutes: float, checkpoint_minutes: float,
+                  threads: int, datasets: tuple[str, ...], dataset_share: float | None,
+                  relook_share: float) -> None:
     """Train a small EyeVLA (Qwen2.5-VL architecture) from scratch on virtual-camera episodes, and on
     recorded looks (--dataset)."""
     require_build_side("train")
     from export.train import TrainConfig, TrainError, train
 
     cfg = TrainConfig(out=out, steps=steps, minutes=minutes, device=device, seed=seed, size=size, batch=batch,
-                      lr=lr, aux=aux, aux_layer=aux_layer, digit_weight=digit_weight, eval_count=eval_count,
+                      lr=lr, aux=aux, aux_layer=aux_layer, digit_weight=digit_weight,
+                      action_weight=action_weight, eval_count=eval_count,
                       eval_s=eval_minutes * 60, checkpoint_s=checkpoint_minutes * 60, threads=threads,
                       datasets=datasets, dataset_share=dataset_share, relook_share=relook_share)
     try:

@@ -114,6 +114,7 @@ class TrainConfig:
     aux_weight: float = 1.0
     aux_layer: int | None = None  # dense: the supervised LM layer k (None: the middle one)
     digit_weight: float = 1.0  # the answer loss's weight on digit tokens (the box coordinates)
+    action_weight: float = 1.0  # its weight on the action tokens (start, coins, end); set per sitting
     eval_count: int = 50
     eval_s: float = 300.0
     checkpoint_s: float = 300.0
@@ -417,10 +418,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     held_out = (eval_samples(encoder, curriculum.final, cfg.eval_count, seed=cfg.seed)
                 if cfg.eval_count else [])
     pad_id, image_pad = int(tokenizer.pad_token_id), encoder.token_ids["<|image_pad|>"]
-    weights = None
-    if cfg.digit_weight != 1.0:
-        weights = torch.ones(model.config.text_config.vocab_size, device=cfg.device)
-        weights[encoder.encode("0123456789")] = cfg.digit_weight
+    weights = answer_weights(encoder, model.config.text_config.vocab_size, cfg)
     n_params = sum(p.numel() for p in model.parameters())
     say(f"training {cfg.size} ({n_params / 1e6:.2f}M parameters) on {cfg.device}, batch {cfg.batch}, "
         f"aux {cfg.aux}, from step {step} -> {out}")
@@ -550,6 +548,19 @@ def cpu_name() -> str:
     return f"{name} ({', '.join(extras) or 'no AVX2'})"
 
 
+def answer_weights(encoder: SampleEncoder, vocab_size: int, cfg: TrainConfig) -> Any:
+    """The answer loss's per-token-class weights: the box's digits `cfg.digit_weight`, the action tokens
+    `cfg.action_weight`, every other token 1 (None when all are 1)."""
+    import torch
+
+    if cfg.digit_weight == 1.0 and cfg.action_weight == 1.0:
+        return None
+    weights = torch.ones(vocab_size, device=cfg.device)
+    weights[encoder.encode("0123456789")] = cfg.digit_weight
+    weights[encoder.encode("".join(encoder.vocabulary.all_tokens))] = cfg.action_weight
+    return weights
+
+
 def sitting(cfg: TrainConfig, step: int, samples: int, elapsed_s: float) -> dict[str, Any]:
     """The `runs` entry of one sitting: when and where it ran, and where it started from."""
     import torch
@@ -557,7 +568,8 @@ def sitting(cfg: TrainConfig, step: int, samples: int, elapsed_s: float) -> dict
     return {"started_utc": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
             "cpu": cpu_name(), "threads": cfg.threads, "device": cfg.device, "torch": torch.__version__,
             "batch": cfg.batch, "lr": cfg.lr, "minutes": cfg.minutes, "stages": cfg.stages,
-            "relook_share": cfg.relook_share, "start_step": step, "start_samples": samples,
+            "relook_share": cfg.relook_share, "digit_weight": cfg.digit_weight,
+            "action_weight": cfg.action_weight, "start_step": step, "start_samples": samples,
             "start_elapsed_s": round(elapsed_s, 1)}
 
 

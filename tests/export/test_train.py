@@ -300,9 +300,27 @@ def test_a_sitting_may_train_on_second_looks_while_its_held_out_eval_stays_first
     held_out = [e for e in made if e is not None and e.split == "eval"]
     assert len(held_out) == 2 and all(e.start_pose[2] == 0 for e in held_out)  # the paper's look from wide
     assert log["runs"][-1]["relook_share"] == 1.0 and log["runs"][0].get("relook_share", 0.0) == 0.0
+    assert log["runs"][-1]["action_weight"] == 1.0  # each sitting records its answer-loss weights
     bad = CliRunner().invoke(__import__("export.cli", fromlist=["main"]).main,
                              ["train", "--out", str(tmp_path / "n"), "--steps", "1", "--relook-share", "2"])
     assert bad.exit_code != 0 and "--relook-share" in bad.output
+
+
+def test_the_answer_loss_weighs_the_box_digits_and_the_action_tokens_as_asked(encoder):
+    from export.train.run import TrainConfig, answer_weights
+
+    vocab = encoder.tokenizer.get_vocab()
+    assert answer_weights(encoder, len(vocab), TrainConfig(out="x", digit_weight=1.0)) is None
+    weights = answer_weights(encoder, len(vocab), TrainConfig(out="x", digit_weight=6.0, action_weight=3.0))
+    actions = [vocab[t] for t in encoder.vocabulary.all_tokens]
+    digits = [vocab[d] for d in "0123456789"]
+    assert len(actions) == 43 and set(weights[actions].tolist()) == {3.0}
+    assert set(weights[digits].tolist()) == {6.0}
+    others = [i for i in range(len(vocab)) if i not in set(actions) | set(digits)]
+    assert set(weights[others].tolist()) == {1.0}  # the box's brackets, commas, <|im_end|>: unweighted
+    cli = __import__("export.cli", fromlist=["main"]).main
+    bad = CliRunner().invoke(cli, ["train", "--out", "n", "--steps", "1", "--action-weight", "0"])
+    assert bad.exit_code != 0 and "--action-weight" in bad.output
 
 
 def test_cli_refuses_a_used_directory_and_a_resume_without_state(tmp_path, trained):
