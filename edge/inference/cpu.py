@@ -98,6 +98,9 @@ def weight_format_advice(manifest: dict[str, Any], isa: CpuIsa) -> tuple[str, st
 
 # 7B stand-in decision time at 2 threads relative to the int8 bundle's, measured side by side
 # (bench/bench_7b.py): on an AVX2-only EPYC (Zen 2) and an AVX-512 VNNI EPYC (Zen 4).
+# Below this width (the reference model: 192) the format's speed is measured per bundle instead
+# (scripts/ship-reference-model picks the reference bundle's by its decision time).
+LARGE_HIDDEN = 1024
 SLOWER_THAN_INT8 = {"nbits4": "1.05x on an AVX2 EPYC, 1.66x on an AVX-512 VNNI EPYC",
                     "nbits8": "1.94x on an AVX2 EPYC"}
 
@@ -108,6 +111,8 @@ def weight_format_speed(manifest: dict[str, Any], isa: CpuIsa) -> tuple[str, str
     fmt = manifest.get("quantization", {}).get("weight_format")
     if fmt not in SLOWER_THAN_INT8 or not isa.is_x86:
         return None
+    if int(manifest.get("text", {}).get("hidden_size", LARGE_HIDDEN)) < LARGE_HIDDEN:
+        return None  # measured at 7B; a small decoder's matmuls are a small share of its decision
     return "warn", (f"weights {fmt} on an x86 CPU: onnxruntime's MatMulNBits prefill is slower than int8's "
                     f"MatMulInteger here (a 7B decision takes {SLOWER_THAN_INT8[fmt]} the int8 bundle's "
                     f"time); for the CPU, build with --target cpu (int8, 7-bit weights)")

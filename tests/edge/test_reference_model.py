@@ -21,18 +21,18 @@ from edge.inference.runtime import Runtime
 ROOT = Path(__file__).resolve().parents[2]
 CHECKPOINT = ROOT / "export" / "reference_checkpoint"
 # On these 20 episodes (deterministic for a given bundle; looks start wide, zoom 0) the shipped bundle
-# (run L's last step, 7-bit int8) measured IoU > 0.5 on 40%, mean IoU 0.334, tilt MAE 8.21° and CR@1
-# 20%; with up to 3 looks CR@3 40% (docs/reference-model.md has the 200-episode table: 51.5%, 3.61°,
-# CR@1 40.5%, CR@3 57.5%). Tilt on 20 episodes is one far miss's figure (200 episodes: 3.61°, against
-# the bundle before's 4.30°). The bundle before L measured CR@3 0.0% on 200 episodes (a second look
-# undid the first), and an early checkpoint that did not ground yet (run D, step ~900) 0% IoU > 0.5
-# with mean IoU 0.015 on the first 10. The bounds sit just outside today's: one episode fewer for
-# IoU > 0.5, CR@1 and CR@3, mean IoU 0.31 (7% under), tilt 9.0° (10% over).
-FLOOR_IOU_HIT = 0.35
-FLOOR_IOU_MEAN = 0.31
-FLOOR_CR_FIRST = 0.15
-FLOOR_CR_RELOOK = 0.35
-CEILING_TILT_MAE = 9.0
+# (run N's last step, nbits8, on an AMD EPYC with AVX-512 VNNI) measured IoU > 0.5 on 60%, mean IoU
+# 0.484, tilt MAE 2.10° and CR@1 60%; with up to 3 looks CR@3 70% (2.3 looks); docs/reference-model.md
+# has the 200-episode table (60.0%, 2.30°, CR@1 54.0%, CR@3 75.0%). The bundle before (L, int8)
+# measured 40% / 0.334 / 8.21° / 20% / 40% here, and an early checkpoint that did not ground yet
+# (run D, step ~900) 0% IoU > 0.5 with mean IoU 0.015 on the first 10. The bounds sit two episodes
+# under today's (MatMulNBits' int8 blocks may round differently on another CPU's kernels), mean IoU
+# 0.44 (9% under), tilt 2.8° (a third over: one far miss moves it by ~1°).
+FLOOR_IOU_HIT = 0.50
+FLOOR_IOU_MEAN = 0.44
+FLOOR_CR_FIRST = 0.50
+FLOOR_CR_RELOOK = 0.60
+CEILING_TILT_MAE = 2.8
 
 
 def test_reference_resolves_to_the_packaged_bundle_and_its_hashes_check():

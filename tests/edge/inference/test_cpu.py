@@ -61,6 +61,10 @@ def test_formats_slower_than_int8_on_x86_are_named(isa):
         level, line = cpu.weight_format_speed(nbits4, amd)
         assert level == "warn" and "nbits4" in line and "--target cpu" in line
         assert cpu.weight_format_speed({"quantization": {"weight_format": "nbits8"}}, xeon)[0] == "warn"
+        small = {"quantization": {"weight_format": "nbits8"}, "text": {"hidden_size": 192}}
+        assert cpu.weight_format_speed(small, amd) is None  # the reference model's: measured when shipped
+        large = {"quantization": {"weight_format": "nbits8"}, "text": {"hidden_size": 3584}}
+        assert cpu.weight_format_speed(large, amd)[0] == "warn"
     assert cpu.weight_format_speed(int8, amd) is None and cpu.weight_format_speed({}, xeon) is None
     arm = cpu.CpuIsa(model="Cortex-A78AE", machine="aarch64", flags=frozenset())
     assert cpu.weight_format_speed(nbits4, arm) is None  # not measured there: nothing claimed
