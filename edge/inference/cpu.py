@@ -96,11 +96,11 @@ def weight_format_advice(manifest: dict[str, Any], isa: CpuIsa) -> tuple[str, st
                     "`eyevla-export build` (7-bit int8 weights) or use --weights nbits8")
 
 
+# Below this decoder width (the reference model: 192) the format's speed is measured per bundle
+# instead (scripts/ship-reference-model picks the reference bundle's by its decision time).
+LARGE_HIDDEN = 1024
 # 7B stand-in decision time at 2 threads relative to the int8 bundle's, measured side by side
 # (bench/bench_7b.py): on an AVX2-only EPYC (Zen 2) and an AVX-512 VNNI EPYC (Zen 4).
-# Below this width (the reference model: 192) the format's speed is measured per bundle instead
-# (scripts/ship-reference-model picks the reference bundle's by its decision time).
-LARGE_HIDDEN = 1024
 SLOWER_THAN_INT8 = {"nbits4": "1.05x on an AVX2 EPYC, 1.66x on an AVX-512 VNNI EPYC",
                     "nbits8": "1.94x on an AVX2 EPYC"}
 
