@@ -7,7 +7,7 @@ A model sees one frame and the instruction, never the mount's pose. When episode
 from a range, the same picture needs a different action per start zoom (pan/tilt per pixel and the zoom
 step both scale with the magnification m(z0)), so even an exact box completes only where the guess is
 close. Episodes: the eval split, seed 0, of the reference camera, with start zoom drawn from `--draw`;
-the completion check is the in-run eval's (`export.train.run.completes`). Prints one row per assumed start
+the completion check is the in-run eval's (`export.train.heldout.completes`). Prints one row per assumed start
 zoom (the true one last: 100% by construction).
 """
 
@@ -21,7 +21,7 @@ import numpy as np
 from edge.geometry import bbox_to_action
 from edge.inference.reference import REFERENCE_CAMERA_SPEC
 from edge.sim.episodes import EpisodeSettings, make_episode
-from export.train.run import completes
+from export.train.heldout import completes
 
 
 def main() -> None:

@@ -245,7 +245,20 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
 @click.option("--steps", type=click.IntRange(1), default=None,
               help="Optimizer steps (with --minutes: whichever ends first).")
 @click.option("--minutes", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="Wall-clock budget in minutes, resumed runs included.")
+              help="Training-time budget in minutes, resumed sittings included (a stopped process's pause "
+                   "does not count); without --samples the learning rate's cosine runs over it.")
+@click.option("--samples", type=click.IntRange(1), default=None,
+              help="A learning-rate schedule over this many samples from where it starts (a fresh run: 0; "
+                   "a resumed run without one: its data position); the run ends there. A resumed run "
+                   "continues its schedule where it stopped, whatever machine or sitting length; a new value "
+                   "re-plans it from the same start.")
+@click.option("--sitting-minutes", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Stop this sitting after so many training minutes, with a checkpoint (--resume goes on).")
+@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
+              help="auto: bf16 autocast where the CPU has avx512_bf16 or amx_bf16 (read at run time), fp32 "
+                   "elsewhere; the weights, optimizer and losses stay fp32.")
+@click.option("--data-workers", type=click.IntRange(0, 1), default=1, show_default=True,
+              help="1: the samples are rendered ahead in a worker process (the second core); 0: inline.")
 @click.option("--device", default="cpu", show_default=True, help="cpu or cuda (cuda:N).")
 @click.option("--resume", is_flag=True, help="Continue the run in --out (optimizer, step, data position).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Weights and training episodes.")
@@ -285,8 +298,10 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
               help="The share of episodes that are a second look: started where a wide first look at the "
                    "target ended, off by an error (what --max-looks looks at); the held-out eval stays "
                    "first looks. Set per sitting.")
-def train_command(out: str, steps: int | None, minutes: float | None, device: str, resume: bool, seed: int,
-                  size: str, batch: int, lr: float, aux: str, aux_layer: int | None, digit_weight: float,
+def train_command(out: str, steps: int | None, minutes: float | None, samples: int | None,
+                  sitting_minutes: float | None, precision: str, data_workers: int, device: str, resume: bool,
+                  seed: int, size: str, batch: int, lr: float, aux: str, aux_layer: int | None,
+                  digit_weight: float,
                   action_weight: float, eval_count: int, eval_minutes: float, checkpoint_minutes: float,
                   threads: int, datasets: tuple[str, ...], dataset_share: float | None,
                   relook_share: float) -> None:
@@ -295,7 +310,9 @@ def train_command(out: str, steps: int | None, minutes: float | None, device: st
     require_build_side("train")
     from export.train import TrainConfig, TrainError, train
 
-    cfg = TrainConfig(out=out, steps=steps, minutes=minutes, device=device, seed=seed, size=size, batch=batch,
+    cfg = TrainConfig(out=out, steps=steps, minutes=minutes, samples=samples, sitting_minutes=sitting_minutes,
+                      precision=precision, data_workers=data_workers, device=device, seed=seed, size=size,
+                      batch=batch,
                       lr=lr, aux=aux, aux_layer=aux_layer, digit_weight=digit_weight,
                       action_weight=action_weight, eval_count=eval_count,
                       eval_s=eval_minutes * 60, checkpoint_s=checkpoint_minutes * 60, threads=threads,

@@ -8,7 +8,7 @@ side and not shipped), each run drawn once even where two logs share it in their
 Samples seen is the data position (train-split episodes drawn, the few skipped ones included), so a run
 continued from another's checkpoint goes on from where that one stopped. Older logs' evals carry only
 their step; their samples are read off the nearest logged step. CR@1 is the in-run eval's (the decoded
-action applied to the start pose, `export.train.run.completes`); runs logged before it have none.
+action applied to the start pose, `export.train.heldout.completes`); runs logged before it have none.
 
 `plot_loss` draws one run's loss.png as it trains: the losses by step, held-out IoU > 0.5 beside them.
 """

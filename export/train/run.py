@@ -23,11 +23,9 @@ from a shipped checkpoint (`export.train.state.warm_start`) keeps that checkpoin
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import datetime
 import json
-import math
 import platform
 import shutil
 import signal
@@ -39,8 +37,6 @@ from typing import Any
 
 import numpy as np
 
-from edge.eval.score import iou
-from edge.sim.episodes import Episode
 from edge.sim.scene import LABELS
 from export.progress import format_seconds
 from export.train.auxiliary import (
@@ -65,6 +61,9 @@ from export.train.data import (
     default_settings,
     eval_samples,
 )
+from export.train.heldout import evaluate
+from export.train.precision import PRECISIONS, autocast, resolve_precision
+from export.train.prefetch import PrefetchedStream
 from export.train.recorded import (
     DatasetError,
     RecordedStream,
@@ -73,6 +72,7 @@ from export.train.recorded import (
     read_datasets,
     recorded_count,
 )
+from export.train.schedule import SampleSchedule, TrainingClock, lr_factor
 
 SIZES = ("tiny", "reference")
 # The curricula: the default, and the eval task's stage alone (a run continued from a trained model).
@@ -102,7 +102,9 @@ class TrainConfig:
 
     out: str
     steps: int | None = None
-    minutes: float | None = None
+    minutes: float | None = None  # training minutes (pauses excluded), resumed sittings included
+    samples: int | None = None  # a schedule over this many samples from where it started (SampleSchedule)
+    sitting_minutes: float | None = None  # this sitting stops after so many training minutes
     device: str = "cpu"
     seed: int = 0
     size: str = "reference"
@@ -122,16 +124,26 @@ class TrainConfig:
     image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE
     camera_spec: str = DEFAULT_CAMERA_SPEC
     threads: int = 1  # 2 threads on a shared 2-core machine were 100x slower per op than 1
+    precision: str = "auto"  # export.train.precision: bf16 autocast where the CPU has it natively
+    data_workers: int = 1  # 1: the samples are made ahead in a worker process (export.train.prefetch)
     stages: str = "full"  # the curriculum: "full" (DEFAULT_STAGES) or "final" (the eval task throughout)
     datasets: tuple[str, ...] = ()  # `eyevla-edge dataset` directories (export.train.recorded)
     dataset_share: float | None = None  # the share of each batch drawn from them (None: 0.25)
     relook_share: float = 0.0  # the share of second-look episodes (EpisodeSettings.relook_share)
 
     def check(self) -> None:
-        if self.steps is None and self.minutes is None:
-            raise TrainError("give --steps N or --minutes M (or both: whichever ends first)")
+        if self.steps is None and self.minutes is None and self.samples is None:
+            raise TrainError("give --samples N, --steps N or --minutes M (or several: whichever ends first)")
         if (self.steps is not None and self.steps < 1) or (self.minutes is not None and self.minutes <= 0):
             raise TrainError(f"--steps ({self.steps}) must be >= 1 and --minutes ({self.minutes}) > 0")
+        if self.samples is not None and self.samples < 1:
+            raise TrainError(f"--samples ({self.samples}) must be >= 1")
+        if self.sitting_minutes is not None and self.sitting_minutes <= 0:
+            raise TrainError(f"--sitting-minutes ({self.sitting_minutes}) must be > 0")
+        if self.precision not in PRECISIONS:
+            raise TrainError(f"--precision {self.precision!r} is unknown; use one of {PRECISIONS}")
+        if self.data_workers not in (0, 1):
+            raise TrainError(f"--data-workers {self.data_workers}: use 1 (a worker process) or 0 (inline)")
         if self.size not in SIZES:
             raise TrainError(f"--size {self.size!r} is unknown; use one of {SIZES}")
         if self.aux not in AUX_LOSSES:
@@ -223,71 +235,6 @@ def losses(model, heads, batch: dict[str, Any], image_pad_id: int, aux: str,
     return out
 
 
-def lr_factor(step: int, progress: float, warmup_steps: int) -> float:
-    """Linear warm-up over `warmup_steps`, then cosine decay to 10% by the end of the run (progress 1)."""
-    warm = min(1.0, (step + 1) / max(1, warmup_steps))
-    return warm * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress))))
-
-
-# ---------------------------------------------------------------------------------- held-out eval
-def evaluate(model, encoder: SampleEncoder, samples: list[Sample]) -> dict[str, float]:
-    """Grammar-constrained greedy decoding (export.verify.torch_greedy, on a CPU copy of the model) on
-    held-out samples: parse rate, IoU > 0.5 share, mean IoU, distinct boxes, action exact-match share,
-    the decoded action's mean absolute error per axis against the truth action, and `cr1`: the share
-    whose decoded action, applied to the start pose (within the soft limits), meets the completion
-    criterion (`eyevla-edge eval`'s CR@1 executes it on the mock mount; this is the same criterion
-    without the mount). An unparsed answer counts as a miss, with the truth action as its error."""
-    from edge.inference.preprocess import rope_position_ids
-    from export.verify import GRAMMAR_MAX_TOKENS, Prompt, torch_greedy
-
-    cpu = copy.deepcopy(model).to("cpu").eval()
-    pad = encoder.token_ids["<|image_pad|>"]
-    parsed, hits, ious, boxes, actions, completed = 0, 0, [], set(), 0, 0
-    errors: dict[str, list[float]] = {"pan": [], "tilt": [], "zoom": []}
-    for s in samples:
-        ids = s.input_ids[:s.answer_start]
-        positions, delta = rope_position_ids(ids, pad, s.grid_thw, 2)
-        tokens = torch_greedy(cpu, Prompt(ids, s.pixel_values, s.grid_thw, positions, delta),
-                              GRAMMAR_MAX_TOKENS, encoder.grammar)
-        try:
-            out = encoder.grammar.parse(tokens)
-        except ValueError:
-            ious.append(0.0)
-            for axis in errors:
-                errors[axis].append(abs(s.episode.truth_action.value(axis)))
-            continue
-        parsed += 1
-        v = iou(out.bbox, s.box)
-        ious.append(v)
-        hits += v > 0.5
-        boxes.add(out.bbox)
-        actions += out.action == encoder.vocabulary.decode(encoder.vocabulary.encode(s.episode.truth_action))
-        for axis in errors:
-            errors[axis].append(abs(out.action.value(axis) - s.episode.truth_action.value(axis)))
-        completed += completes(s.episode, out.action)
-    n = max(1, len(samples))
-    return {"n": len(samples), "parse": parsed / n, "iou50": hits / n, "mean_iou": float(np.mean(ious)),
-            "distinct_boxes": len(boxes), "action_exact": actions / n, "cr1": completed / n,
-            **{f"{axis}_mae": float(np.mean(v)) if v else None for axis, v in errors.items()}}
-
-
-def completes(episode: Episode, action) -> bool:
-    """Whether `action` (an edge.actions.Action) from the episode's start pose, clamped to its soft
-    limits, meets the completion criterion for its target (False when the target is behind the camera)."""
-    moved = (episode.start_pose[0] + action.pan_deg, episode.start_pose[1] + action.tilt_deg,
-             episode.start_pose[2] + action.zoom_units)
-    limits = list(episode.settings.limits)
-    limits[2] = (max(limits[2][0], 0.0), min(limits[2][1], episode.camera.zoom_max_units))
-    pose = tuple(min(max(v, lo), hi) for v, (lo, hi) in zip(moved, limits, strict=True))
-    cam = episode.open_camera()
-    try:
-        return bool(cam.score(episode.label, pose=pose).ok)
-    except ValueError:  # behind the camera
-        return False
-    finally:
-        cam.close()
-
-
 # ---------------------------------------------------------------------------------- files
 def _write_log(out: Path, log: dict[str, Any]) -> None:
     tmp = out / (LOG_FILE + ".tmp")
@@ -356,6 +303,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise TrainError("--device cuda: torch sees no CUDA device here; use --device cpu")
     torch.set_num_threads(max(1, cfg.threads))
+    precision, precision_why = resolve_precision(cfg.precision, cfg.device)
     datasets = read_datasets(cfg.datasets, cfg.image_size) if not resume else []  # before --out is written
     model, tokenizer, state = _start(cfg, out, resume)
     cfg.check()
@@ -409,8 +357,12 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
         for key in ("history", "best"):
             if state.get(key):
                 log[key] = state[key]
-    log["runs"].append(sitting(cfg, step, position, elapsed_before))
-    stream = SampleStream(encoder, curriculum, seed=cfg.seed, position=position)
+    schedule = _schedule(cfg, state, position, say)
+    log["runs"].append({**sitting(cfg, step, position, elapsed_before), "precision": precision,
+                        "data_workers": cfg.data_workers,
+                        **({"schedule": schedule.to_dict()} if schedule else {})})
+    stream = (PrefetchedStream(encoder, curriculum, seed=cfg.seed, position=position) if cfg.data_workers
+              else SampleStream(encoder, curriculum, seed=cfg.seed, position=position))
     recorded = (RecordedStream(encoder, datasets, seed=cfg.seed,
                                position=int((state or {}).get("dataset_position", 0))) if datasets else None)
     if recorded is not None:
@@ -422,28 +374,40 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     n_params = sum(p.numel() for p in model.parameters())
     say(f"training {cfg.size} ({n_params / 1e6:.2f}M parameters) on {cfg.device}, batch {cfg.batch}, "
         f"aux {cfg.aux}, from step {step} -> {out}")
+    say(f"{precision} ({precision_why}), {cfg.threads} thread(s), samples made "
+        + ("in a worker process" if cfg.data_workers else "inline")
+        + (f"; schedule: samples {schedule.start_samples}..{schedule.end}" if schedule else ""))
     if recorded is not None:
         say(mix_line(datasets, cfg.dataset_share, cfg.aux in ATTENTION_WEIGHT))
-    t0 = time.monotonic()
-    last_eval = last_ckpt = t0
+    clock = TrainingClock(elapsed_before)
+    last_eval = last_ckpt = time.monotonic()
     window: list[dict[str, float]] = []
 
     def progress_now() -> float:
+        """The share of the run done: the first of its step, minute and sample budgets to end."""
         done = [step / cfg.steps] if cfg.steps else []
         if cfg.minutes:
-            done.append((elapsed_before + time.monotonic() - t0) / (cfg.minutes * 60))
+            done.append(clock.total / (cfg.minutes * 60))
+        if schedule is not None:
+            done.append(schedule.progress(stream.position))
         return max(done)
+
+    def lr_progress() -> float:
+        return schedule.progress(stream.position) if schedule is not None else progress_now()
+
+    def sitting_over() -> bool:
+        return cfg.sitting_minutes is not None and clock.sitting >= cfg.sitting_minutes * 60
 
     def checkpoint() -> None:
         state = {"step": step, "position": stream.position, "optimizer": opt.state_dict(),
                  "dataset_position": recorded.position if recorded is not None else 0,
                  "datasets": fingerprints,
                  "head": head.state_dict() if head is not None else None,
-                 "elapsed_s": elapsed_before + time.monotonic() - t0, "train": log["train"],
+                 "elapsed_s": clock.total, "train": log["train"], "schedule": schedule and schedule.to_dict(),
                  "eval": log["eval"], "config": asdict(cfg), "runs": log["runs"],
                  "history": log.get("history"), "heads_first": heads_first, "best": log.get("best")}
         log["runs"][-1].update(end_step=step, end_samples=stream.position,
-                               end_elapsed_s=round(state["elapsed_s"], 1))
+                               end_elapsed_s=round(state["elapsed_s"], 1), paused_s=round(clock.paused_s, 1))
         if recorded is not None:
             log["runs"][-1]["end_recorded"] = recorded.position
         save(out, model, tokenizer, out / "preprocessor_config.json", state)
@@ -455,8 +419,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
             return
         started = time.monotonic()
         result = {"step": step, "samples": stream.position,
-                  "elapsed_s": round(elapsed_before + time.monotonic() - t0, 1),
-                  **evaluate(model, encoder, held_out)}
+                  "elapsed_s": round(clock.total, 1), **evaluate(model, encoder, held_out)}
         result["eval_s"] = round(time.monotonic() - started, 1)
         best = max(log["eval"], key=_merit, default=None)
         log["eval"].append(result)
@@ -475,9 +438,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     stop: list[int] = []
     previous = {sig: signal.signal(sig, lambda number, _frame: stop.append(number))
                 for sig in (signal.SIGTERM, signal.SIGINT)}
+    start_progress = progress_now()
     try:
-        while progress_now() < 1.0 and not stop:
-            progress = progress_now()
+        while progress_now() < 1.0 and not stop and not sitting_over():
+            progress = lr_progress()
             opt.param_groups[0]["lr"] = (cfg.lr * lr_factor(step - heads_first, progress, cfg.warmup_steps)
                                          if step >= heads_first else 0.0)
             for g in opt.param_groups[1:]:
@@ -485,20 +449,22 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
             mixed = recorded_count(cfg.dataset_share, cfg.batch, step) if recorded is not None else 0
             samples = stream.batch(cfg.batch - mixed, progress) + (recorded.take(mixed) if mixed else [])
             batch = collate(samples, pad_id, image_pad, cfg.device)
-            parts = losses(model, head, batch, image_pad, cfg.aux, tap, weights)
-            loss = parts["text"] + cfg.aux_weight * sum(v for k, v in parts.items() if k != "text")
+            with autocast(precision, cfg.device):
+                parts = losses(model, head, batch, image_pad, cfg.aux, tap, weights)
+                loss = parts["text"] + cfg.aux_weight * sum(v for k, v in parts.items() if k != "text")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 1.0)
             opt.step()
             step += 1
             window.append({k: float(v.detach()) for k, v in parts.items()})
+            clock.tick()
             if step % cfg.log_every == 0 or progress_now() >= 1.0:
-                spent = time.monotonic() - t0
+                spent = clock.sitting
                 entry = {"step": step, "samples": stream.position,
                          **({"recorded": recorded.position} if recorded is not None else {}),
                          "lr": opt.param_groups[0]["lr"],
-                         "elapsed_s": round(elapsed_before + spent, 1),
+                         "elapsed_s": round(clock.total, 1),
                          "stage": curriculum.stage_at(progress),
                          **{k: float(np.mean([w[k] for w in window])) for k in window[0]}}
                 log["train"].append(entry)
@@ -506,7 +472,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
                 drawn = recorded.position - log["runs"][-1]["start_recorded"] if recorded is not None else 0
                 rate = (stream.position - position + drawn) / max(spent, 1e-9)
                 done = progress_now()
-                eta = (1.0 - done) * spent / max(done - _progress_at_start(state, cfg), 1e-9)
+                eta = (1.0 - done) * spent / max(done - start_progress, 1e-9)
                 say(f"step {step}" + (f"/{cfg.steps}" if cfg.steps else "") + f" loss {entry['text']:.4f}"
                     + "".join(f" {k} {entry[k]:.3f}" for k in parts if k != "text")
                     + f" lr {entry['lr']:.2e} stage {entry['stage']} {rate:.1f} samples/s"
@@ -514,13 +480,18 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
             now = time.monotonic()
             if now - last_eval >= cfg.eval_s:
                 run_eval()
+                clock.tick()  # an eval or a checkpoint is training time too
                 last_eval = time.monotonic()
             if now - last_ckpt >= cfg.checkpoint_s:
                 checkpoint()
+                clock.tick()
                 last_ckpt = time.monotonic()
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        clock.close()
+        if isinstance(stream, PrefetchedStream):
+            stream.close()
     run_eval()
     if tap is not None:
         tap.remove()
@@ -573,11 +544,15 @@ def sitting(cfg: TrainConfig, step: int, samples: int, elapsed_s: float) -> dict
             "start_elapsed_s": round(elapsed_s, 1)}
 
 
-def _progress_at_start(state: dict[str, Any] | None, cfg: TrainConfig) -> float:
-    """The run's progress when this process started (0 for a fresh run)."""
-    if state is None:
-        return 0.0
-    done = [state["step"] / cfg.steps] if cfg.steps else []
-    if cfg.minutes:
-        done.append(state["elapsed_s"] / (cfg.minutes * 60))
-    return max(done)
+def _schedule(cfg: TrainConfig, state: dict[str, Any] | None, position: int,
+              say: Callable[[str], None]) -> SampleSchedule | None:
+    """The run's sample schedule: the state's, continued; a new one from `position` where `--samples`
+    starts one; or the state's re-planned to a new `--samples` total (the learning rate moves to it)."""
+    kept = SampleSchedule.from_dict((state or {}).get("schedule"))
+    if cfg.samples is None or (kept is not None and kept.samples == cfg.samples):
+        return kept
+    if kept is None:
+        return SampleSchedule(position, cfg.samples)
+    say(f"--samples {cfg.samples}: the schedule from sample {kept.start_samples} re-planned from "
+        f"{kept.samples} samples (the learning rate moves to the new curve's)")
+    return SampleSchedule(kept.start_samples, cfg.samples)

@@ -15,21 +15,6 @@ from edge.sim.episodes import SPLIT_SCENE_SEEDS
 pytest.importorskip("torch")
 
 
-@pytest.fixture(scope="module")
-def encoder():
-    from export.tiny import build_tokenizer
-    from export.train.data import SampleEncoder
-
-    return SampleEncoder(build_tokenizer(), (224, 168))
-
-
-@pytest.fixture(scope="module")
-def curriculum():
-    from export.train.data import Curriculum, default_settings
-
-    return Curriculum(default_settings())
-
-
 def test_train_and_eval_samples_come_from_disjoint_splits(encoder, curriculum):
     from export.train.data import SampleStream, eval_samples
 
@@ -254,7 +239,7 @@ def test_the_curve_draws_a_compared_run_beside_the_shipped_one_and_shared_histor
 def test_the_in_run_completion_check_is_the_criterion_at_the_truth(curriculum):
     from edge.actions import Action
     from edge.sim.episodes import make_episode
-    from export.train.run import completes
+    from export.train.heldout import completes
 
     episode = make_episode(0, 0, dataclasses.replace(curriculum.final, split="eval"))
     assert completes(episode, episode.truth_action)
@@ -293,8 +278,9 @@ def test_a_sitting_may_train_on_second_looks_while_its_held_out_eval_stays_first
         made.append(episode)
         return episode
 
-    monkeypatch.setattr(data, "_episode_or_none", record)
-    log = train(_config(out, steps=6, eval_count=2, relook_share=1.0), resume=True, say=lambda _line: None)
+    monkeypatch.setattr(data, "_episode_or_none", record)  # in this process: samples made inline
+    log = train(_config(out, steps=6, eval_count=2, relook_share=1.0, data_workers=0), resume=True,
+                say=lambda _line: None)
     trained_on = [e for e in made if e is not None and e.split == "train"]
     assert len(trained_on) >= 4 and sum(e.start_pose[2] > 0 for e in trained_on) >= len(trained_on) - 1
     held_out = [e for e in made if e is not None and e.split == "eval"]
@@ -352,3 +338,26 @@ def test_appearance_scenes_give_each_label_its_own_colour_and_shape():
             assert share > 0.3, (obj.label, share)  # the fill colour (the label's text covers some)
     with pytest.raises(ValueError, match="flavour"):
         generate_scene(1, flavour="plain")
+
+
+def test_a_sample_schedule_resumes_on_its_curve_and_can_be_re_planned(tmp_path):
+    from export.train import train
+
+    full = train(_config(tmp_path / "full", steps=None, samples=8, data_workers=0), say=lambda _line: None)
+    assert [e["samples"] for e in full["train"]] == [2, 4, 6, 8]  # the run ends where its samples do
+
+    def stop_at_step_3(line: str) -> None:
+        if line.startswith("step 3"):
+            raise _Stop
+
+    out = tmp_path / "cut"
+    with pytest.raises(_Stop):
+        train(_config(out, steps=None, samples=8), say=stop_at_step_3)
+    resumed = train(_config(out, steps=None, samples=8), resume=True, say=lambda _line: None)
+    assert [e["lr"] for e in resumed["train"]] == pytest.approx([e["lr"] for e in full["train"]])
+    assert resumed["runs"][-1]["schedule"] == {"start_samples": 0, "samples": 8}
+    lines: list[str] = []
+    longer = train(_config(out, steps=None, samples=12), resume=True, say=lines.append)
+    assert any("re-planned from 8 samples" in line for line in lines)
+    assert longer["train"][-1]["samples"] == 12 and longer["runs"][-1]["schedule"]["samples"] == 12
+    assert longer["train"][-1]["lr"] < longer["train"][-3]["lr"]  # the new curve decays to its own end

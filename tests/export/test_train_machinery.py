@@ -1,0 +1,139 @@
+"""The training machinery around the model: samples made ahead in a worker process, the sample-counted
+learning-rate schedule, the pause-excluding clock, and the precision read off the CPU's flags."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+
+def _same(a, b) -> None:
+    assert [s.episode.scene_seed for s in a] == [s.episode.scene_seed for s in b]
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.input_ids, y.input_ids)
+        np.testing.assert_array_equal(x.pixel_values, y.pixel_values)
+
+
+def test_prefetched_samples_are_the_inline_streams_across_a_stage_change(encoder, curriculum):
+    from export.train.data import SampleStream
+    from export.train.prefetch import PrefetchedStream
+
+    late = next(s.start for s in curriculum.stages if s.start > 0)  # the second stage's start
+    plan = [(2, 0.0), (3, 0.0), (2, late), (1, late), (2, 0.0)]  # on to stage 2, and back
+    inline = SampleStream(encoder, curriculum, seed=5, position=7)
+    with PrefetchedStream(encoder, curriculum, seed=5, position=7, depth=4) as ahead:
+        time.sleep(1.0)  # let the worker fill its queue with first-stage samples
+        for size, progress in plan:
+            _same(ahead.batch(size, progress), inline.batch(size, progress))
+            assert ahead.position == inline.position  # what a checkpoint records: taken, not made
+    assert {s.episode.settings.n_objects for s in inline.batch(2, late)} != {1}  # the stages differ
+
+
+def test_a_dead_data_worker_is_an_error_not_a_hang(encoder, curriculum):
+    from export.train.prefetch import DataWorkerError, PrefetchedStream
+
+    stream = PrefetchedStream(encoder, curriculum, seed=0, position=3, depth=2)
+    try:
+        stream.batch(1, 0.0)
+        stream._process.kill()
+        stream._process.join(10)
+        with pytest.raises(DataWorkerError, match=r"died .* at sample 4"):
+            for _ in range(10):  # what it had queued comes first
+                stream.batch(1, 0.0)
+    finally:
+        stream.close()
+    assert not stream._process.is_alive()
+
+
+_ORPHAN = """
+import os, signal, sys
+from export.tiny import build_tokenizer
+from export.train.data import Curriculum, SampleEncoder, default_settings
+from export.train.prefetch import PrefetchedStream
+if __name__ == "__main__":
+    encoder = SampleEncoder(build_tokenizer(), (224, 168))
+    stream = PrefetchedStream(encoder, Curriculum(default_settings()), depth=2)
+    stream.batch(1, 0.0)
+    print(stream._process.pid, flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)  # the training process killed: its worker must not live on
+"""
+
+
+def test_the_worker_ends_when_the_training_process_is_killed(tmp_path):
+    script = tmp_path / "orphan.py"
+    script.write_text(_ORPHAN)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120,
+                          cwd=os.getcwd(), env={**os.environ, "PYTHONPATH": os.getcwd()})
+    assert done.returncode == -signal.SIGKILL, done.stderr[-2000:]
+    worker = int(done.stdout.split()[0])
+    for _ in range(100):  # its poll sees the parent gone within a poll or two (0.5 s each)
+        try:
+            os.kill(worker, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    os.kill(worker, signal.SIGKILL)
+    pytest.fail(f"the data worker {worker} outlived its killed training process by 10 s")
+
+
+def test_a_sample_schedule_counts_from_where_it_started():
+    from export.train.schedule import SampleSchedule, lr_factor
+
+    s = SampleSchedule(start_samples=1000, samples=400)
+    assert (s.progress(1000), s.progress(1200), s.progress(1400), s.end) == (0.0, 0.5, 1.0, 1400)
+    assert s.progress(900) == 0.0
+    assert SampleSchedule.from_dict(s.to_dict()) == s and SampleSchedule.from_dict(None) is None
+    assert lr_factor(100, 0.0, 10) == 1.0 and lr_factor(100, 1.0, 10) == pytest.approx(0.1)
+    with pytest.raises(ValueError):
+        SampleSchedule(0, 0)
+
+
+def test_the_training_clock_leaves_a_pause_out():
+    from export.train.schedule import TrainingClock
+
+    clock = TrainingClock(before=100.0)
+    try:
+        for _ in range(5):
+            time.sleep(0.01)
+            clock.tick()
+        time.sleep(0.5)  # stopped: a SIGSTOP'd process is continued by SIGCONT, which the clock sees
+        os.kill(os.getpid(), signal.SIGCONT)
+        clock.tick()
+    finally:
+        clock.close()
+    assert clock.paused_s >= 0.4
+    assert clock.sitting < 0.3 and clock.total == pytest.approx(100.0 + clock.sitting)
+    assert signal.getsignal(signal.SIGCONT) is not clock._continued  # handed back
+
+
+@pytest.mark.parametrize("flags, device, want", [({"avx2", "avx512f"}, "cpu", "fp32"),
+                                                 ({"avx2", "avx512_bf16"}, "cpu", "bf16"),
+                                                 ({"amx_bf16", "amx_tile"}, "cpu", "bf16"),
+                                                 (set(), "cpu", "fp32")])
+def test_auto_precision_is_read_off_the_cpus_flags(flags, device, want):
+    from export.train.precision import resolve_precision
+
+    got, why = resolve_precision("auto", device, flags)
+    assert got == want and why
+    assert resolve_precision("fp32", device, {"avx512_bf16"})[0] == "fp32"
+    slow = resolve_precision("bf16", device, {"avx2"})
+    assert slow[0] == "bf16" and "emulated" in slow[1]
+    with pytest.raises(ValueError, match="unknown"):
+        resolve_precision("fp16", device, flags)
+
+
+def test_cpu_flags_reads_x86_and_arm_cpuinfo():
+    from export.train.precision import cpu_flags
+
+    assert cpu_flags("processor\t: 0\nflags\t\t: fpu avx2 avx512_bf16\n\nflags : other\n") == {
+        "fpu", "avx2", "avx512_bf16"}
+    assert cpu_flags("processor : 0\nFeatures : fp asimd bf16\n") == {"fp", "asimd", "bf16"}
+    assert cpu_flags("nothing here") == set()
