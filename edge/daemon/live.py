@@ -16,8 +16,9 @@ most once every 30 s for the whole process (one throttle, whichever viewer), whi
 
 The protocol has no authentication (no token; the SDK offers TLS but no client check): config.py
 refuses a non-loopback address unless `live_allow_remote = true`. The SDK speaks subprotocol
-`foxglove.sdk.v1`, the renamed `foxglove.websocket.v1` with the same messages; a client that offers
-only the old name is refused (HTTP 400).
+`foxglove.sdk.v1` only, the renamed `foxglove.websocket.v1` with the same messages; its server listens
+on a loopback port of its own behind `edge.daemon.live_door.SubprotocolDoor`, which owns the address
+the user gave and serves both names (`@foxglove/ws-protocol` and older Lichtblick offer the old one).
 
 The `foxglove-sdk` package (the `record` extra) is imported only when a publisher starts.
 """
@@ -32,12 +33,13 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from edge.daemon.live_door import SDK_SUBPROTOCOL, SUBPROTOCOLS, SubprotocolDoor
 from edge.daemon.logs import log_event
 from edge.daemon.record import LookToRecord, bundle_identity, wait_drained
 from edge.daemon.record_format import CHANNELS, compressed_image, look_messages, message_bytes, schema_data
 
 LIVE_EXTRA_HINT = "--live needs the `record` extra: pip install 'eyevla-edge[record]' (foxglove-sdk)"
-SUBPROTOCOL = "foxglove.sdk.v1"
+SUBPROTOCOL = SDK_SUBPROTOCOL  # what the SDK's own server speaks; the door serves SUBPROTOCOLS
 LIVE_FRAME_TOPIC = "/camera/live"
 LIVE_CHANNELS: dict[str, str] = {**CHANNELS, LIVE_FRAME_TOPIC: "foxglove.CompressedImage"}
 VIEWER_BACKLOG_MESSAGES = 32  # per viewer, in the SDK: about 30 MB at most with 640x480 PNG frames
@@ -78,15 +80,22 @@ class LivePublisher:
                                     message_encoding="json", context=self._context)
             for topic, name in LIVE_CHANNELS.items()}
         _watch_sdk_log(foxglove)
-        self._server = foxglove.start_server(
-            name="eyevla-edge", host=host, port=port, context=self._context,
+        self._server = foxglove.start_server(  # loopback only: viewers come in through the door
+            name="eyevla-edge", host="127.0.0.1", port=0, context=self._context,
             server_listener=_Viewers(self), message_backlog_size=backlog)  # RuntimeError: cannot bind
-        self.host, self.port = host, int(self._server.port)
+        try:
+            self._door = SubprotocolDoor(host, port, backend_port=self._server.port)  # OSError: in use
+        except OSError:
+            self._server.stop()
+            for channel in self._channels.values():
+                channel.close()
+            raise
+        self.host, self.port = host, self._door.port
         with _OPEN_LOCK:
             _OPEN.append(self)
         self._thread = threading.Thread(target=self._run, name="eyevla-live", daemon=True)
         self._thread.start()
-        log_event("live", address=self.address, frame_hz=self.frame_hz, protocol=SUBPROTOCOL)
+        log_event("live", address=self.address, frame_hz=self.frame_hz, protocols=",".join(SUBPROTOCOLS))
 
     @property
     def address(self) -> str:
@@ -115,7 +124,7 @@ class LivePublisher:
         """For GET /v1/status: the address, viewers, what was published and dropped."""
         with self._lock:
             viewers = sum(1 for subs in self._viewers.values() if subs)
-            return {"address": self.address, "protocol": SUBPROTOCOL, "viewers": viewers,
+            return {"address": self.address, "protocols": list(SUBPROTOCOLS), "viewers": viewers,
                     "looks_published": self.looks_published, "looks_dropped": self.looks_dropped,
                     "looks_unwatched": self.looks_unwatched, "frames_published": self.frames_published,
                     "frame_hz": self.frame_hz, "viewer_overflows": self.viewer_overflows,
@@ -135,6 +144,7 @@ class LivePublisher:
                 _OPEN.remove(self)
             else:
                 return
+        self._door.close()
         self._server.stop()
         for channel in self._channels.values():
             channel.close()
@@ -283,7 +293,7 @@ def _watch_sdk_log(foxglove: Any) -> None:
 
 def open_live_publisher(config: Any, runtime: Any) -> LivePublisher:
     """The publisher `run --live` uses, on config.live's address at config.live_frame_hz. ImportError
-    (one line naming the extra) without the SDK; RuntimeError for an address it cannot bind."""
+    (one line naming the extra) without the SDK; OSError for an address it cannot bind."""
     address = config.live_address
     return LivePublisher(address.host, address.port, bundle=bundle_identity(runtime),
                          frame_hz=config.live_frame_hz)

@@ -32,8 +32,9 @@ def test_summary_counts_reads_every_outcome():
 
 
 def test_gstreamer_cases_in_their_own_process():
-    collected = subprocess.run([sys.executable, "-m", "pytest", "-q", "--collect-only", "-p", "no:cacheprovider",
-                                str(CASES)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    collected = subprocess.run([sys.executable, "-m", "pytest", "-q", "--collect-only", "-p",
+                                "no:cacheprovider", str(CASES)], cwd=ROOT, capture_output=True, text=True,
+                               timeout=120)
     total = sum(1 for line in collected.stdout.splitlines() if "::" in line)
     assert collected.returncode == 0 and total >= 6, collected.stdout[-3000:] + collected.stderr[-2000:]
     done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider", str(CASES)],

@@ -131,9 +131,13 @@ def test_a_viewer_gets_the_looks_the_recording_holds_and_the_live_frame(tmp_path
     client = ApiClient(daemon.server.address, timeout_s=120)
     url = daemon.live.address
     try:
-        with pytest.raises(InvalidStatus), connect(  # the SDK speaks the protocol's new name only
-                url, subprotocols=[Subprotocol("foxglove.websocket.v1")], open_timeout=10):
-            pass
+        with connect(url, subprotocols=[Subprotocol("foxglove.websocket.v1")],  # the old name: served too
+                     open_timeout=10) as old_name:
+            assert old_name.subprotocol == "foxglove.websocket.v1"
+            assert json.loads(old_name.recv(timeout=10))["op"] == "serverInfo"
+        with pytest.raises(InvalidStatus), connect(url, subprotocols=[Subprotocol("some.other.v1")],
+                                                   open_timeout=10):
+            pass  # a name neither: the SDK's own refusal comes through the door
         with viewer_connection(url) as ws:
             viewer = Viewer(ws)
             assert viewer.server_info["name"] == "eyevla-edge"
