@@ -262,7 +262,7 @@ def check_camera(spec: str | None) -> list[Check]:
             frame = camera.read_fresh(timeout_s=5.0)
     except (CameraError, ValueError, OSError) as exc:
         return [*out, Check(FAIL, "camera", f"{spec!r}: {exc}",
-                            "check the camera spec (README, Camera specs)")]
+                            "check the camera spec (docs/guide.md, Camera specs)")]
     h, w = frame.image.shape[:2]
     return [*out, Check(OK, "camera", f"{spec!r} opens and gives {w}x{h} frames")]
 
@@ -372,7 +372,7 @@ def check_systemd() -> list[Check]:
     systemctl = shutil.which("systemctl")
     if systemctl is None:
         return [Check(WARN, "systemd", "systemctl not found: the service cannot be checked",
-                      "the unit is systemd/eyevla-edge.service (README, Running as a service)")]
+                      "the unit is systemd/eyevla-edge.service (docs/guide.md, Running as a service)")]
 
     def ask(verb: str) -> str:
         try:
@@ -388,4 +388,4 @@ def check_systemd() -> list[Check]:
         return [Check(WARN, "systemd", f"{UNIT}: {active}, {enabled}",
                       f"sudo systemctl start {UNIT}; journalctl -u {UNIT} -n 50 says why it stopped")]
     return [Check(WARN, "systemd", f"{UNIT} is not installed ({enabled})",
-                  "install it: README, Running as a service")]
+                  "install it: docs/guide.md, Running as a service")]

@@ -236,7 +236,7 @@ def _fallback_fix(status: int) -> str:
     """The fix an error answer carries when the code that raised it named none."""
     if status >= 500:
         return "see GET /v1/status and the daemon's log (journalctl -u eyevla-edge)"
-    return "see the request table of the local API in the README"
+    return "see the request table of the local API in docs/guide.md"
 
 
 def _rounded(data: Any) -> Any:

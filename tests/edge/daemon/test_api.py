@@ -546,7 +546,7 @@ def test_every_error_answer_carries_a_fix(daemon, method, path, raw):
     assert status >= 400 and payload["error"] and payload["message"] and payload["fix"], payload
 
 
-def test_every_status_code_the_api_uses_is_in_the_readme_table():
+def test_every_status_code_the_api_uses_is_in_the_guides_table():
     import re
     from pathlib import Path
 
@@ -557,12 +557,12 @@ def test_every_status_code_the_api_uses_is_in_the_readme_table():
         used |= {int(c) for c in re.findall(r"http_status\s*=\s*(\d{3})", text)}
         used |= {int(c) for c in re.findall(r"_json\((\d{3})", text)}
         used |= {int(c) for c in re.findall(r"HTTP/1\.1 (\d{3}) ", text)}
-    readme = (root / "README.md").read_text(encoding="utf-8")
-    section = readme.split("### The local API", 1)[1].split("\n## ", 1)[0]
+    guide = (root / "docs" / "guide.md").read_text(encoding="utf-8")
+    section = guide.split("### The local API", 1)[1].split("\n## ", 1)[0]
     listed = {int(c) for c in re.findall(r"\b([45]\d\d)\b", section)}
     used = {c for c in used if c >= 400}
     assert used >= {400, 401, 404, 405, 409, 413, 422, 500, 502, 503, 504}  # the scan finds them
-    assert used <= listed, f"status codes used but not in the README's API section: {sorted(used - listed)}"
+    assert used <= listed, f"status codes used but not in the guide's API section: {sorted(used - listed)}"
 
 
 def test_status_poses_have_no_float_noise(daemon):
