@@ -8,6 +8,7 @@ reads the source is marked lost: `read_latest` raises `CameraLost` until a recon
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from pathlib import Path
@@ -44,6 +45,17 @@ class ImageFileSource(FrameSource):
 
 
 # ---------------------------------------------------------------------------------- OpenCV capture
+OPENCV_LOG_HINT = "OPENCV_LOG_LEVEL=WARNING shows OpenCV's own messages"
+
+
+def quiet_opencv_log() -> None:
+    """Silence OpenCV's C++ log ("[ WARN:0@0.233] global cap_v4l.cpp:915 open VIDEOIO…"): it writes
+    straight to stderr and breaks the daemon's key=value lines, and a camera that fails raises
+    CameraError with the fix instead. OPENCV_LOG_LEVEL, where the user set it, wins."""
+    if "OPENCV_LOG_LEVEL" not in os.environ:
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+
+
 def _describe(source: int | str) -> str:
     return f"camera index {source}" if isinstance(source, int) else f"camera {source!r}"
 
@@ -96,9 +108,10 @@ class OpenCVCamera(ReaderThreadSource):
         self._timeout_hint = f"is the camera streaming? {_open_fix(source)}"
         self._stop = threading.Event()
         self.reconnects = 0
+        quiet_opencv_log()
         self._cap = self._open()
         if self._cap is None:
-            raise CameraError(f"could not open {self.name}: {_open_fix(source)}")
+            raise CameraError(f"could not open {self.name}: {_open_fix(source)} ({OPENCV_LOG_HINT})")
         self._thread = threading.Thread(target=self._run, name=f"camera-reader {self.name}", daemon=True)
         self._thread.start()
 

@@ -160,8 +160,8 @@ def calibrate_command(
             "(the firmware raises a hard-limit alarm there), then homes again."
         )
     click.echo(f"The result goes to {path}" + (" (the old file is kept as .bak)." if path.exists() else "."))
-    if not yes:
-        click.confirm("Keep the area around the mount clear. Move the mount now?", abort=True)
+    if not yes and not _confirm_move():
+        raise click.Abort()
 
     settings = Settings(
         margin_deg=margin, zoom_max_units=zoom_max, settle_s=settle, probe_switches=probe_switches
@@ -459,3 +459,19 @@ def _plot_panel(img, rect, title, points, line, *, bars=False, extra=()):
     for x, y in extra:
         px, py = to_px(x, y)
         cv2.line(img, (px + 4, to_px(x, ymin)[1]), (px + 4, py), (220, 80, 0), 3)
+
+
+def _confirm_move() -> bool:
+    """Ask before the mount moves. No answer at all (standard input closed: a script, a pipe, ssh without
+    a terminal) is an error that says to pass --yes, not click's bare "Aborted!"."""
+    import sys
+
+    try:
+        return click.confirm("Keep the area around the mount clear. Move the mount now?", default=False)
+    except click.Abort:
+        if sys.stdin is None or not sys.stdin.isatty():
+            click.echo()
+            raise click.ClickException("calibrate asks before it moves the mount, and no answer came "
+                                       "(standard input is not a terminal): pass --yes to move without "
+                                       "asking") from None
+        raise

@@ -15,7 +15,7 @@ from typing import Any
 
 import click
 
-from edge.cli.options import EVAL_SOURCES, action_source_option
+from edge.cli.options import EVAL_SOURCES, action_source_option, bundle_failure
 from edge.cli.run import _box, assemble, describe_look, load_runtime
 
 DEMO_INSTRUCTIONS = ("What is the brand of the {label}?", "Zoom in on the {label}.",
@@ -154,7 +154,7 @@ def _oracle_runtime(config: Any, label: Any) -> _OracleRuntime:
     try:
         return _OracleRuntime(load_runtime(config), label)
     except (BundleError, ValueError, OSError) as exc:
-        raise click.ClickException(f"bundle {config.bundle}: {exc}") from None
+        raise bundle_failure(config.bundle, exc) from None
 
 
 class _Expectation:

@@ -39,12 +39,19 @@ def doctor(config_path: str | None, bundle: str | None, camera: str | None, port
                                                     else None)
     lock = Path(lock_path) if lock_path else (DEFAULT_LOCK if DEFAULT_LOCK.is_file() else None)
     config_checks, values = checks.check_config(config)
+
+    def named(what: str, given: str | None, option: str, check):
+        if given is None and values is None:  # the config names it, and did not parse
+            return [checks.unknown_from_config(config, what, option)]
+        return check(given if given is not None else values.get(what))
+
     found = [*checks.check_python(), *checks.check_dependencies(lock), *checks.check_onnxruntime(),
              *checks.check_cpu(), *config_checks,
-             *checks.check_bundle(bundle or values.get("bundle"), quick)]
+             *named("bundle", bundle, "--bundle", lambda b: checks.check_bundle(b, quick))]
     if not quick:
-        found += [*checks.check_camera(camera or values.get("camera")),
-                  *checks.check_port(port or values.get("port"), user), *checks.check_systemd()]
+        found += [*named("camera", camera, "--camera", checks.check_camera),
+                  *named("port", port, "--port", lambda p: checks.check_port(p, user)),
+                  *checks.check_systemd()]
     failed = [c for c in found if c.level == checks.FAIL]
     if as_json:
         click.echo(json.dumps({"ok": not failed, "checks": [c.__dict__ for c in found]}, indent=2))

@@ -345,6 +345,12 @@ def check_port(port: str | None, user: str | None) -> list[Check]:
                       f"sudo usermod -aG {group} {name} (then log in again); for the service: "
                       f"SupplementaryGroups={group} in its unit")]
     holders = port_holders(port)
+    mocks = [(pid, cmd) for pid, cmd in holders if _is_mock(cmd)]
+    if mocks and len(mocks) == len(holders):  # the mock keeps its own pty open: that is how it serves it
+        who = ", ".join(f"pid {pid}" for pid, _ in mocks)
+        return [Check(OK, "port", f"{where}: user {name} may open it; it is the mock firmware's pty "
+                                  f"(eyevla-edge mock, {who}), which keeps it open to serve it")]
+    holders = [(pid, cmd) for pid, cmd in holders if not _is_mock(cmd)]
     if holders:
         who = ", ".join(f"pid {pid} ({cmd[:60]})" for pid, cmd in holders)
         level = OK if any("eyevla-edge run" in cmd for _, cmd in holders) else WARN
@@ -353,9 +359,24 @@ def check_port(port: str | None, user: str | None) -> list[Check]:
     return [Check(OK, "port", f"{where}: user {name} may open it")]
 
 
+def _is_mock(cmdline: str) -> bool:
+    """A holder that is our own mock firmware (eyevla-edge mock, or its modules run directly)."""
+    import re
+
+    return bool(re.search(r"(eyevla-edge|edge\.cli)\s+mock\b|firmware_bridge\.(mock|modbus_sim)\b", cmdline))
+
+
 # ---------------------------------------------------------------------------- config and systemd
-def check_config(path: Path | None) -> tuple[list[Check], dict[str, Any]]:
-    """The config file's validity, and its values (for the other checks)."""
+def unknown_from_config(path: Path, what: str, option: str) -> Check:
+    """What doctor says instead of checking `what` (bundle, camera, port) when the config that names it
+    did not parse: checking a default instead would answer a question nobody asked."""
+    return Check(WARN, what, f"not checked: {path} did not parse, so its {what} is unknown",
+                 f"fix the config (above), or name one with {option}")
+
+
+def check_config(path: Path | None) -> tuple[list[Check], dict[str, Any] | None]:
+    """The config file's validity, and its values (for the other checks); None for a config that did
+    not parse."""
     from edge.daemon.config import ConfigError, load_config, read_config_file
 
     if path is None:
@@ -364,7 +385,7 @@ def check_config(path: Path | None) -> tuple[list[Check], dict[str, Any]]:
         values = read_config_file(path)
         load_config(path)
     except ConfigError as exc:
-        return [Check(FAIL, "config", str(exc), f"edit {path}; systemd/edge.toml lists every key")], {}
+        return [Check(FAIL, "config", str(exc), f"edit {path}; systemd/edge.toml lists every key")], None
     return [Check(OK, "config", f"{path}: valid ({len(values)} keys set)")], values
 
 

@@ -60,3 +60,10 @@ def action_source_option(sources: Sequence[str] = LOOK_SOURCES, default: str | N
     """`--action-source` as a fixed choice (a wrong value: exit 2 naming the choices)."""
     return click.option("--action-source", type=click.Choice(list(sources)), default=default,
                         show_default=default is not None, help=help)
+
+
+def bundle_failure(bundle: Any, exc: Exception) -> click.ClickException:
+    """One line for a bundle that did not load: the error alone where it already names the bundle's
+    path (BundleError does: "B/tokenizer.json: sha256 …"), else prefixed with which bundle."""
+    message = str(exc)
+    return click.ClickException(message if str(bundle) in message else f"bundle {bundle}: {message}")

@@ -11,6 +11,7 @@ from typing import Any
 import click
 
 from edge.cli.infer import THREADS_HELP
+from edge.cli.options import bundle_failure
 
 RECORDINGS = click.argument("recordings", nargs=-1, required=True, type=click.Path(exists=True))
 
@@ -23,7 +24,7 @@ def _load(bundle: str, threads: int) -> Any:
     try:
         return Runtime.load(resolve_bundle(bundle), threads=threads)
     except (BundleError, ReferenceBundleMissing, ValueError, OSError) as exc:
-        raise click.ClickException(f"bundle {bundle}: {exc}") from None
+        raise bundle_failure(bundle, exc) from None
 
 
 def _need_extra() -> None:
@@ -33,6 +34,11 @@ def _need_extra() -> None:
         import mcap  # noqa: F401
     except ImportError:
         raise click.ClickException(RECORD_EXTRA_HINT) from None
+
+
+def _bundle_name(bundle: str) -> str:
+    """How replay names a --bundle/--compare value: 'reference' is the shipped bundle, not a role."""
+    return "the shipped reference bundle" if bundle == "reference" else f"bundle {bundle}"
 
 
 @click.command("replay")
@@ -60,8 +66,10 @@ def replay(recordings: tuple[str, ...], bundle: str, compare: str | None, report
         raise click.ClickException(f"no .mcap recordings in {', '.join(recordings)}")
     first = _load(bundle, threads)
     second = _load(compare, threads) if compare else None
-    reference, new = ("the recording", bundle) if second is None else (bundle, compare)
-    click.echo(f"replaying {len(files)} recording(s): reference = {reference}, new = {new}")
+    reference, new = ("the recording", _bundle_name(bundle)) if second is None else (
+        _bundle_name(bundle), _bundle_name(compare))
+    click.echo(f"replaying {len(files)} recording(s): {new} against {reference}"
+               + (" (its recorded decisions)" if second is None else ""))
 
     def progress(d: Any) -> None:
         flag = "" if d.same_tokens else "  <- differs"
@@ -94,6 +102,17 @@ def _recorded_looks(recordings: tuple[str, ...]) -> list[Any]:
     return [look for path in files for look in read_recording(path).looks()]
 
 
+def _find_look(looks: list[Any], wanted: str) -> list[Any]:
+    """The looks a --look value names: its whole look_id, or a look's number in its run (`--look 1` for
+    SESSION-00001, as the daemon numbers them; several runs may each have one)."""
+    exact = [look for look in looks if look.look_id == wanted]
+    if exact or not wanted.strip().isdigit():
+        return exact
+    number = int(wanted)
+    return [look for look in looks if look.look_id.rpartition("-")[2].isdigit()
+            and int(look.look_id.rpartition("-")[2]) == number]
+
+
 def _label_text(label: Any) -> str:
     if label is None:
         return "unlabelled"
@@ -118,7 +137,8 @@ def _write_preview(directory: str, look: Any) -> str:
 
 @click.command("label")
 @RECORDINGS
-@click.option("--look", "look_id", help="The look to label (its look_id), with --confirm, --box or --reject.")
+@click.option("--look", "look_id", help="The look to label: its look_id, or its number in the run (1 for "
+                                        "…-00001), with --confirm, --box or --reject.")
 @click.option("--confirm", is_flag=True, help="The model's box is the target.")
 @click.option("--box", help="The right box: x1,y1,x2,y2 in the before frame's pixels (a correction).")
 @click.option("--reject", is_flag=True, help="No usable target in this look (kept out of any dataset).")
@@ -156,7 +176,10 @@ def label(recordings: tuple[str, ...], look_id: str | None, confirm: bool, box: 
             if look_id is None or len(chosen) != 1:
                 raise click.UsageError("give --look ID and exactly one of --confirm, --box X1,Y1,X2,Y2, "
                                        "--reject")
-            found = [look for look in looks if look.look_id == look_id]
+            found = _find_look(looks, look_id)
+            if len(found) > 1:
+                ids = ", ".join(x.look_id for x in found)
+                raise click.ClickException(f"look {look_id} is ambiguous: {ids} (give the whole look_id)")
             if not found:
                 raise click.ClickException(f"look {look_id} is not in {', '.join(recordings)} "
                                            f"(`eyevla-edge label {recordings[0]} --list` lists them)")
@@ -220,7 +243,7 @@ def dataset(recordings: tuple[str, ...], out_dir: str, include_unconfirmed: bool
             b = Bundle.load(resolve_bundle(bundle), verify_hashes=False)
             vocabulary, size = b.vocabulary(), (b.preprocess.width, b.preprocess.height)
         except (BundleError, ReferenceBundleMissing, OSError) as exc:
-            raise click.ClickException(f"bundle {bundle}: {exc}") from None
+            raise bundle_failure(bundle, exc) from None
     result = build_dataset(recordings, out_dir, include_unconfirmed=include_unconfirmed, input_size=size,
                            vocabulary=vocabulary)
     s = result.summary()

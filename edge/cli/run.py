@@ -16,7 +16,7 @@ from typing import Any
 import click
 
 from edge.cli.infer import THREADS_HELP, check_lines, clamp_lines
-from edge.cli.options import action_source_option, joined, providers_option
+from edge.cli.options import action_source_option, bundle_failure, joined, providers_option
 
 WARM_INSTRUCTION = "Look at the object in the centre."
 
@@ -119,7 +119,7 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
         try:
             runtime = load_runtime(config)
         except (BundleError, ValueError, OSError) as exc:
-            raise click.ClickException(f"bundle {config.bundle}: {exc}") from None
+            raise bundle_failure(config.bundle, exc) from None
         log_event("bundle_loaded", bundle=config.bundle, ms=(time.monotonic() - t0) * 1000)
     recorder = None
     if config.record:
@@ -404,6 +404,9 @@ def look(instruction: str, api: str | None, token: str | None, config_path: str 
     """Send one instruction to the running daemon and print what it decided and did."""
     from edge.daemon.errors import ServiceError
 
+    if not instruction.strip():  # the daemon's own answer would suggest a JSON body
+        raise click.UsageError('INSTRUCTION is empty: say what to look at, e.g. '
+                               'eyevla-edge look "What is the brand of the pen?"')
     client = _client_from(api, token, config_path, timeout_s)
     body: dict[str, Any] = {"execute": not no_execute}
     if start_pose:
@@ -447,6 +450,9 @@ def describe_look(got: dict[str, Any]) -> str:
                      f"final pose {_pose(got['final_pose'])}")
     t = got.get("timings_ms", {})
     lines.append("timings  " + "  ".join(f"{k} {v:.0f} ms" for k, v in t.items()))
+    if got.get("look_id"):  # recorded (run --record): the id `label --look` and POST /v1/label take
+        lines.append(f"look id  {got['look_id']}  (label it: eyevla-edge label REC_DIR --look "
+                     f"{got['look_id']} --confirm, or POST /v1/label)")
     return "\n".join(lines)
 
 

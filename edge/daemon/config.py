@@ -303,7 +303,7 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     out = {}
     for key, value in data.items():
         if key not in _FIELDS:
-            raise ConfigError(f"{path}: unknown key {key!r}; known keys: {', '.join(sorted(_FIELDS))}")
+            raise ConfigError(f"{path}: unknown key {key!r}; {_did_you_mean(key)}")
         out[key] = _coerce(key, value, str(path))
     return out
 
@@ -328,3 +328,13 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | N
             raise ConfigError(f"unknown setting {key!r}")
         values[key] = _coerce(key, value, f"option --{key.replace('_', '-')}")
     return EdgeConfig(**values).check(source)
+
+
+def _did_you_mean(key: str) -> str:
+    """The closest known keys to a misspelt one, or where the list is (not all 35 keys in one line)."""
+    import difflib
+
+    close = difflib.get_close_matches(key, sorted(_FIELDS), n=3, cutoff=0.6)
+    if close:
+        return "did you mean " + " or ".join(repr(k) for k in close) + "?"
+    return "systemd/edge.toml lists every key with its meaning"

@@ -309,3 +309,12 @@ def test_move_optics_to_lands_the_optics_on_target_from_either_side() -> None:
         mount.move_to(0.0, 0.0)
         mount.move_to(1.0, 1.0)  # a plain move up after a move down: the optics stay short by the backlash
         assert mount.simulator.physical_pose()[0] == pytest.approx(1.0 - BACKLASH["pan"], abs=0.01)
+
+
+def test_no_answer_in_a_non_terminal_says_to_pass_yes(tmp_path: Path) -> None:
+    out = tmp_path / "c.json"
+    result = CliRunner().invoke(main, ["calibrate", "--port", PORT, "--camera", CAMERA, "--out", str(out)],
+                                input="")  # standard input closed, as under a script or a pipe
+    assert result.exit_code == 1
+    assert "Move the mount now?" in result.output and "pass --yes" in result.output
+    assert "Aborted" not in result.output and not out.exists()

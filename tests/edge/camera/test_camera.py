@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -174,3 +175,21 @@ def test_read_fresh_waits_for_a_frame_captured_after_the_call(video):
     cv2.imwrite(str(path), np.zeros((8, 8, 3), np.uint8))
     asked = time.monotonic()
     assert ImageFileSource(path).read_fresh().timestamp_s >= asked
+
+
+def test_a_camera_that_does_not_open_writes_no_opencv_lines_into_the_log():
+    """OpenCV's own "[ WARN:0@0.1] global cap_v4l.cpp…" lines would break the key=value log: silenced,
+    and the error says how to see them (OPENCV_LOG_LEVEL, which wins where it is set)."""
+    import subprocess
+    import sys
+
+    code = ("from edge.camera.capture import OpenCVCamera\n"
+            "from edge.frames import CameraError\n"
+            "try:\n    OpenCVCamera(97)\nexcept CameraError as exc:\n    print(exc)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env={k: v for k, v in os.environ.items() if k != "OPENCV_LOG_LEVEL"})
+    assert "could not open camera index 97" in done.stdout and "OPENCV_LOG_LEVEL" in done.stdout
+    assert "WARN" not in done.stderr and "[" not in done.stderr, done.stderr
+    loud = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "OPENCV_LOG_LEVEL": "WARNING"})
+    assert "could not open camera index 97" in loud.stdout  # the user's level is kept (lines or not)

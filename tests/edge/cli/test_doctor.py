@@ -126,3 +126,37 @@ def test_a_vendor_build_in_place_of_the_stock_wheel_is_not_a_failure(monkeypatch
     del vendor["onnxruntime-gpu"]
     found = {c.name: c for c in checks.check_dependencies(None)}
     assert found["onnxruntime"].level == "fail" and found["onnxruntime"].detail == "not installed"
+
+
+def test_a_config_that_does_not_parse_leaves_its_bundle_camera_and_port_unchecked(tmp_path):
+    config = tmp_path / "edge.toml"
+    config.write_text('bundle = "/srv/mine"\nport = [\n')  # not TOML
+    done = _doctor("--config", str(config), "--json")
+    found = _by_name(done.output)
+    assert done.exit_code == 1 and found["config"]["level"] == "fail"
+    for what, option in (("bundle", "--bundle"), ("camera", "--camera"), ("port", "--port")):
+        assert found[what]["level"] == "warn", found[what]  # not the shipped bundle's verdict
+        assert f"{config} did not parse" in found[what]["detail"] and option in found[what]["fix"]
+    named = _by_name(_doctor("--config", str(config), "--bundle", "reference", "--quick", "--json").output)
+    assert named["bundle"]["level"] == "ok"  # what the command line names is still checked
+
+
+def test_the_mock_serving_its_own_pty_is_not_a_program_to_close(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    link = tmp_path / "ttyMOCK"
+    mock = subprocess.Popen([sys.executable, "-m", "edge.cli", "mock", "--link", str(link), "--fast"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while not link.exists():
+            assert mock.poll() is None and time.monotonic() < deadline, mock.stdout.read()
+            time.sleep(0.05)
+        port = _by_name(_doctor("--port", str(link), "--camera", "sim:generate?seed=1", "--json").output)
+    finally:
+        mock.terminate()
+        mock.wait(timeout=30)
+    assert port["port"]["level"] == "ok", port["port"]
+    assert "mock firmware's pty" in port["port"]["detail"] and "close" not in port["port"].get("fix", "")

@@ -111,3 +111,19 @@ def test_the_demo_prints_no_fill_for_a_target_outside_the_frame():
     outside = _verdict_text(Completion(False, (0.7, 0.1), 0.31))
     assert "31%" not in outside and "not wholly in the frame" in outside and "inside frame no" in outside
     assert "fill 40%" in _verdict_text(Completion(True, (0.05, 0.02), 0.40))
+
+
+def test_look_with_an_empty_instruction_says_what_to_type_not_a_json_body():
+    for empty in ("", "   "):
+        got = CliRunner().invoke(main, ["look", empty, "--api", "127.0.0.1:9"])  # nothing listens there
+        assert got.exit_code == 2 and "INSTRUCTION is empty" in got.output, got.output
+        assert 'eyevla-edge look "What is the brand of the pen?"' in got.output and "{" not in got.output
+
+
+def test_a_bundle_error_names_its_path_once():
+    from edge.cli.options import bundle_failure
+    from edge.inference.bundle import BundleError
+
+    named = bundle_failure("/srv/b", BundleError("/srv/b/tokenizer.json: sha256 does not match"))
+    assert named.message == "/srv/b/tokenizer.json: sha256 does not match"
+    assert bundle_failure("/srv/b", OSError("disk full")).message == "bundle /srv/b: disk full"

@@ -123,3 +123,22 @@ def test_the_label_command_labels_from_flags_and_walks_the_rest(tmp_path, daemon
     out = run(main, ["label", str(rec), "--all"], input="r\nq\n")
     assert out.exit_code == 0 and read_labels(rec)[ids[0]].verdict == "rejected"
     assert read_labels(rec)[ids[1]].verdict == "corrected"  # q left it as it was
+
+
+def test_a_look_is_named_by_its_number_too_and_look_prints_the_id_to_use(tmp_path, daemon_recording):
+    from edge.cli.run import describe_look
+
+    rec = tmp_path / "rec"
+    shutil.copytree(daemon_recording, rec)
+    ids = [look.look_id for look in read_recording(recordings_in([rec])[0]).looks()]
+    assert ids[2].endswith("-00003")
+    out = CliRunner().invoke(main, ["label", str(rec), "--look", "3", "--reject"])
+    assert out.exit_code == 0, out.output
+    assert read_labels(rec)[ids[2]].verdict == "rejected" and f"{ids[2]}: rejected" in out.output
+    out = CliRunner().invoke(main, ["label", str(rec), "--look", "9", "--reject"])
+    assert out.exit_code == 1 and "look 9 is not in" in out.output
+    answer = {"look_id": ids[0], "decision": {"bbox": [1, 2, 3, 4], "action": {}}, "executed": False,
+              "final_pose": {"pan_deg": 0, "tilt_deg": 0, "zoom_units": 0}, "timings_ms": {"total": 5.0}}
+    text = describe_look(answer)
+    assert f"look id  {ids[0]}" in text and f"--look {ids[0]}" in text
+    assert "look id" not in describe_look({**answer, "look_id": None})  # not recorded: nothing to label

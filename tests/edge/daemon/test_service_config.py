@@ -48,7 +48,9 @@ def test_default_path_used_when_it_exists(tmp_path):
     ('deadline_s = nan\n', ["deadline_s", "a finite number"]),
     ('move_timeout_s = inf\n', ["move_timeout_s", "a finite number"]),
     ('listen = "nowhere"\n', ["listen", "HOST:PORT"]),
-    ('colour = "red"\n', ["unknown key 'colour'", "port"]),
+    ('colour = "red"\n', ["unknown key 'colour'", "systemd/edge.toml lists every key"]),
+    ('bundel = "x"\n', ["unknown key 'bundel'", "did you mean 'bundle'?"]),
+    ('deadline = 30\n', ["unknown key 'deadline'", "'deadline_s'"]),
     ('port = \n', ["not valid TOML"]),
 ])
 def test_file_errors_name_file_key_and_allowed_values(tmp_path, text, words):

@@ -43,6 +43,9 @@ def test_the_recording_bundle_agrees_on_every_look_and_the_report_says_so(daemon
                                     "--report", str(report), "--threads", "1", "--min-same-action", "1"])
     assert out.exit_code == 0, out.output
     assert "the bundle that recorded them" in out.output and "not the bundle" not in out.output
+    # 'reference' names the shipped bundle here, not a role in the comparison
+    assert "the shipped reference bundle against the recording (its recorded decisions)" in out.output
+    assert "new = reference" not in out.output
     data = json.loads((report / "replay.json").read_text())
     s = data["summary"]
     assert s["looks"] == 3
