@@ -7,7 +7,16 @@ import sys
 
 import click
 
-from export.verify import CLEAR_MARGIN, MAX_MEAN_KL, MIN_CLEAR_AGREEMENT
+from export.verify import (
+    CLEAR_MARGIN,
+    MAX_DELTA_DEG,
+    MAX_DELTA_ZOOM_UNITS,
+    MAX_MEAN_KL,
+    MIN_CLEAR_AGREEMENT,
+    MIN_CLEAR_DECISIONS,
+    MIN_DECISION_IOU,
+    REFERENCE_DTYPES,
+)
 
 BUILD_SIDE = ("torch", "transformers", "onnx", "onnxscript", "safetensors")
 INSTALL_HINT = "pip install torch==2.13.0 && pip install 'eyevla-edge[export]'"
@@ -169,10 +178,26 @@ def build(model_dir: str, out: str, weights: str | None, embed: str | None, bloc
 @click.option("--min-clear-agreement", type=float, default=MIN_CLEAR_AGREEMENT, show_default=True,
               help=f"The smallest share of clear choices (transformers' top-1 ahead by >= {CLEAR_MARGIN:g} "
                    f"nats) where the bundle's top-1 token must be the same.")
+@click.option("--min-clear-decisions", type=float, default=MIN_CLEAR_DECISIONS, show_default=True,
+              help="The smallest share of clearly decided prompts (every choice clear) whose decision "
+                   "(box + pan/tilt/zoom) the bundle must keep within the tolerances below.")
+@click.option("--min-iou", type=float, default=MIN_DECISION_IOU, show_default=True,
+              help="Decision tolerance: the bundle's box against the reference's box.")
+@click.option("--max-delta-deg", type=float, default=MAX_DELTA_DEG, show_default=True,
+              help="Decision tolerance: |pan| and |tilt| difference, degrees.")
+@click.option("--max-delta-zoom", type=float, default=MAX_DELTA_ZOOM_UNITS, show_default=True,
+              help="Decision tolerance: |zoom| difference, raw zoom units.")
+@click.option("--reference-dtype", type=click.Choice(REFERENCE_DTYPES), default="fp32", show_default=True,
+              help="What transformers runs in. bf16: half the memory (a 7B checkpoint in about 15 GB "
+                   "instead of 30), freed before the bundle loads; graph diffs are then not compared and "
+                   "the KL bound allows for bf16's own rounding.")
 @click.option("--threads", type=int, default=1, show_default=True)
 def verify(model_dir: str, bundle_dir: str, n_prompts: int, steps: int, max_diff: float,
-           max_kl: float, min_clear_agreement: float, threads: int) -> None:
-    """Compare a bundle with transformers on synthetic prompts; exit 1 when a threshold fails."""
+           max_kl: float, min_clear_agreement: float, min_clear_decisions: float, min_iou: float,
+           max_delta_deg: float, max_delta_zoom: float, reference_dtype: str, threads: int) -> None:
+    """Compare a bundle with transformers on synthetic prompts: per-graph parity, greedy tokens, the
+    next-token distributions at the grammar's choices (KL), and the decisions themselves (box IoU,
+    |delta| pan/tilt/zoom against the reference's); exit 1 when a threshold fails."""
     require_build_side("verify")
     from edge.inference.bundle import BundleError
     from export.onnx_export import ExportError
@@ -181,8 +206,10 @@ def verify(model_dir: str, bundle_dir: str, n_prompts: int, steps: int, max_diff
     try:
         _threads(threads)
         report = verify_bundle(model_dir, bundle_dir, n_prompts=n_prompts, steps=steps, max_diff=max_diff,
-                               max_kl=max_kl, min_clear_agreement=min_clear_agreement, threads=threads,
-                               progress=click.echo)
+                               max_kl=max_kl, min_clear_agreement=min_clear_agreement,
+                               min_clear_decisions=min_clear_decisions, min_iou=min_iou,
+                               max_delta_deg=max_delta_deg, max_delta_zoom=max_delta_zoom,
+                               reference_dtype=reference_dtype, threads=threads, progress=click.echo)
     except (ExportError, BundleError, ValueError, OSError) as exc:
         raise click.ClickException(str(exc)) from exc
     click.echo(report.format())

@@ -86,8 +86,9 @@ def read_image_settings(model_dir: str | Path) -> dict[str, Any]:
     }
 
 
-def load_checkpoint(model_dir: str | Path) -> Checkpoint:
-    """Load model (fp32, eager attention, eval) and tokenizer; ExportError for a non-Qwen2.5-VL dir."""
+def load_checkpoint(model_dir: str | Path, dtype=None) -> Checkpoint:
+    """Load model (fp32 unless `dtype`, a torch dtype; eager attention, eval) and tokenizer; ExportError
+    for a non-Qwen2.5-VL dir."""
     import torch
     from transformers import AutoTokenizer, Qwen2_5_VLForConditionalGeneration
 
@@ -100,7 +101,7 @@ def load_checkpoint(model_dir: str | Path) -> Checkpoint:
     if not getattr(tokenizer, "is_fast", False):
         raise ExportError(f"{root}: the tokenizer is not a fast (tokenizer.json) tokenizer; the bundle needs "
                           f"tokenizer.json")
-    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(root, dtype=torch.float32,
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(root, dtype=dtype or torch.float32,
                                                                attn_implementation="eager")
     return Checkpoint(root, model.eval(), tokenizer, read_image_settings(root))
 

@@ -18,9 +18,20 @@ For each synthetic prompt (a generated image at the bundle's model input size + 
   second by at least `CLEAR_MARGIN` nats). A random-weight checkpoint's near-ties move the exact
   bbox + action (reported, not judged) but not these.
 
+- decisions (what the camera does): the bundle's own decision (the device's path, free-running) against
+  transformers' constrained one, per prompt: box IoU against the reference's box and |delta| of pan, tilt
+  and zoom. Judged on the prompts whose every grammar choice transformers made clearly (a near-tie
+  anywhere lets a digit flip and what follows change, through no fault of the format): at least
+  `min_clear_decisions` of them within the tolerances (`DecisionStats`); the rest are reported.
+
+The reference runs first for every prompt, then the bundle. In fp32 (the default) transformers stays
+loaded for the graph diffs; in bf16 (`reference_dtype="bf16"`, half the memory: a 7B checkpoint in about
+15 GB) it is freed before the bundle loads, graph diffs are not compared, fp32 greedy identity is not
+required, and the KL bound grows by `BF16_KL_ALLOWANCE` for the reference's own rounding.
+
 `verify_bundle` returns a VerifyReport; `eyevla-export verify` prints it and exits non-zero when fp32
-parity is worse than `max_diff`, fp32 greedy tokens differ, the mean KL is above `max_kl`, or the
-clear-margin top-1 agreement is below `min_clear_agreement`.
+parity is worse than `max_diff`, fp32 greedy tokens differ, the mean KL is above `max_kl`, the
+clear-margin top-1 agreement is below `min_clear_agreement`, or too few clear decisions agree (`judge`).
 """
 
 from __future__ import annotations
@@ -207,7 +218,8 @@ def _torch_inputs(model, prompt: Prompt) -> dict[str, Any]:
     import torch
 
     ids = torch.from_numpy(prompt.input_ids)[None]
-    return {"input_ids": ids, "pixel_values": torch.from_numpy(prompt.pixel_values),
+    pixels = torch.from_numpy(prompt.pixel_values).to(model.dtype)  # a bf16 reference takes bf16 pixels
+    return {"input_ids": ids, "pixel_values": pixels,
             "image_grid_thw": torch.tensor([prompt.grid_thw]),
             "mm_token_type_ids": (ids == model.config.image_token_id).long(),
             "attention_mask": torch.ones_like(ids)}
@@ -314,14 +326,10 @@ def _log_softmax(x: np.ndarray) -> np.ndarray:
     return x - np.log(np.exp(x).sum())
 
 
-def choice_logits(model, ort_model: OrtBundle, prompt: Prompt, grammar, answer: list[int]
-                  ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(transformers' logits, the bundle's logits) over the legal tokens at each open grammar choice of
-    `answer` (transformers' constrained output), both sides teacher-forced on it."""
-    import torch
-
-    steps: list[np.ndarray] = []  # the legal ids before each answer token that had a choice
+def choice_points(grammar, answer: list[int]) -> tuple[list[int], list[np.ndarray]]:
+    """(answer positions, legal ids there) of every open grammar choice along `answer`."""
     at: list[int] = []
+    steps: list[np.ndarray] = []
     state = grammar.initial_state()
     for j, token in enumerate(answer):
         if grammar.is_done(state):
@@ -331,6 +339,14 @@ def choice_logits(model, ort_model: OrtBundle, prompt: Prompt, grammar, answer: 
             steps.append(allowed)
             at.append(j)
         state = grammar.advance(state, token)
+    return at, steps
+
+
+def torch_choice_logits(model, prompt: Prompt, answer: list[int], at: list[int], steps: list[np.ndarray]
+                        ) -> list[np.ndarray]:
+    """transformers' logits (fp32) over the legal tokens at each choice, teacher-forced on `answer`."""
+    import torch
+
     if not at:
         return []
     n = len(prompt.input_ids)
@@ -339,7 +355,16 @@ def choice_logits(model, ort_model: OrtBundle, prompt: Prompt, grammar, answer: 
     full = Prompt(ids, prompt.pixel_values, prompt.grid_thw, prompt.positions, prompt.rope_delta)
     with torch.no_grad():
         logits = model(**_torch_inputs(model, full)).logits[0].float().numpy()
-    # the bundle: the prompt, then the answer up to each choice (the graph gives the last position's state)
+    return [logits[n - 1 + j][allowed] for j, allowed in zip(at, steps, strict=True)]
+
+
+def ort_choice_logits(ort_model: OrtBundle, prompt: Prompt, answer: list[int], at: list[int],
+                      steps: list[np.ndarray]) -> list[np.ndarray]:
+    """The bundle's logits over the legal tokens at each choice, teacher-forced on `answer` (the prompt,
+    then the answer up to each choice: the graph gives the last position's state)."""
+    if not at:
+        return []
+    n = len(prompt.input_ids)
     hidden, past = prefill(ort_model, prompt)
     out, fed = [], 0
     for j, allowed in zip(at, steps, strict=True):
@@ -348,9 +373,105 @@ def choice_logits(model, ort_model: OrtBundle, prompt: Prompt, grammar, answer: 
             positions = _next_positions(prompt, n + fed, len(run))
             hidden, past = ort_model.step(ort_model.embeddings(run), positions, past)
             fed = j
-        got = np.asarray(ort_model.lm_head.logits(hidden, allowed), dtype=np.float32)
-        out.append((logits[n - 1 + j][allowed], got))
+        out.append(np.asarray(ort_model.lm_head.logits(hidden, allowed), dtype=np.float32))
     return out
+
+
+def choice_logits(model, ort_model: OrtBundle, prompt: Prompt, grammar, answer: list[int]
+                  ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(transformers' logits, the bundle's logits) over the legal tokens at each open grammar choice of
+    `answer` (transformers' constrained output), both sides teacher-forced on it."""
+    at, steps = choice_points(grammar, answer)
+    return list(zip(torch_choice_logits(model, prompt, answer, at, steps),
+                    ort_choice_logits(ort_model, prompt, answer, at, steps), strict=True))
+
+
+def is_clear(ref_logits: np.ndarray) -> bool:
+    """The reference's choice is clear: its best legal logit leads the second by >= CLEAR_MARGIN."""
+    top2 = np.sort(np.asarray(ref_logits, np.float64))[-2:]
+    return len(top2) < 2 or top2[1] - top2[0] >= CLEAR_MARGIN
+
+
+# ---------------------------------------------------------------------------- decisions
+# A decision of the bundle agrees with the reference's when its box overlaps the reference's box by
+# IoU >= MIN_DECISION_IOU and each action axis is within MAX_DELTA_DEG / MAX_DELTA_ZOOM_UNITS. Judged on
+# the prompts whose every grammar choice the reference made clearly (a near-tie anywhere lets one
+# digit flip and the rest follow, with no fault of the bundle); MIN_CLEAR_DECISIONS of those must agree.
+# The box: the eval's IoU > 0.5 hit; the action: 10 steps of the 0.1-degree pan/tilt resolution (the
+# vocabulary's smallest place), and 5% of the 999-unit zoom range.
+MIN_DECISION_IOU = 0.5
+MAX_DELTA_DEG = 1.0
+MAX_DELTA_ZOOM_UNITS = 50.0
+MIN_CLEAR_DECISIONS = 0.9
+
+
+@dataclass
+class DecisionDelta:
+    """One prompt's decision on both sides: box IoU and |delta| per action axis (None when either side
+    gave no complete box + action), and whether the reference decided it clearly (every choice clear)."""
+
+    iou: float | None
+    pan_deg: float | None
+    tilt_deg: float | None
+    zoom_units: float | None
+    clear: bool
+
+    @classmethod
+    def between(cls, ref, got, clear: bool) -> DecisionDelta:
+        """`ref`, `got`: (bbox, Action) or the raw ids of an output that did not parse."""
+        from edge.eval.score import iou
+
+        if not _is_decision(ref) or not _is_decision(got):
+            return cls(None, None, None, None, clear)
+        (rb, ra), (gb, ga) = ref, got
+        return cls(iou([float(v) for v in rb], [float(v) for v in gb]), abs(ra.pan_deg - ga.pan_deg),
+                   abs(ra.tilt_deg - ga.tilt_deg), abs(ra.zoom_units - ga.zoom_units), clear)
+
+    def agrees(self, min_iou: float, max_deg: float, max_zoom: float) -> bool:
+        return (self.iou is not None and self.iou >= min_iou and self.pan_deg <= max_deg
+                and self.tilt_deg <= max_deg and self.zoom_units <= max_zoom)
+
+
+def _is_decision(side) -> bool:
+    return isinstance(side, tuple) and len(side) == 2 and hasattr(side[1], "pan_deg")
+
+
+@dataclass
+class DecisionStats:
+    """Decision-level deltas over prompts (the bundle's own decode against the reference's)."""
+
+    deltas: list[DecisionDelta] = field(default_factory=list)
+    min_iou: float = MIN_DECISION_IOU
+    max_deg: float = MAX_DELTA_DEG
+    max_zoom: float = MAX_DELTA_ZOOM_UNITS
+
+    def summary(self, only_clear: bool = False) -> dict[str, Any]:
+        """n, incomplete, mean IoU, IoU >= min share, mean and max |delta| per axis, share agreeing."""
+        chosen = [d for d in self.deltas if d.clear or not only_clear]
+        done = [d for d in chosen if d.iou is not None]
+        out: dict[str, Any] = {"n": len(chosen), "incomplete": len(chosen) - len(done)}
+        if done:
+            out["mean_iou"] = float(np.mean([d.iou for d in done]))
+            out["iou_hit"] = sum(d.iou >= self.min_iou for d in done) / len(done)
+            for axis in ("pan_deg", "tilt_deg", "zoom_units"):
+                values = [getattr(d, axis) for d in done]
+                out[f"mean_{axis}"], out[f"max_{axis}"] = float(np.mean(values)), float(np.max(values))
+        out["agree"] = (sum(d.agrees(self.min_iou, self.max_deg, self.max_zoom) for d in chosen) / len(chosen)
+                        if chosen else None)
+        return out
+
+    def format_line(self, label: str, only_clear: bool = False) -> str:
+        s = self.summary(only_clear)
+        if not s["n"]:
+            return f"  decisions, {label}: none"
+        if "mean_iou" not in s:
+            return f"  decisions, {label} ({s['n']} prompts): none complete on both sides"
+        return (f"  decisions, {label} ({s['n']} prompts): box IoU mean {s['mean_iou']:.3f}, "
+                f">= {self.min_iou:g} on {s['iou_hit']:.0%}; |d pan| mean {s['mean_pan_deg']:.2f} "
+                f"max {s['max_pan_deg']:.2f} deg, |d tilt| mean {s['mean_tilt_deg']:.2f} max "
+                f"{s['max_tilt_deg']:.2f} deg, |d zoom| mean {s['mean_zoom_units']:.1f} max "
+                f"{s['max_zoom_units']:.1f} units; within tolerance {s['agree']:.0%}"
+                + (f"; {s['incomplete']} incomplete" if s["incomplete"] else ""))
 
 
 # ---------------------------------------------------------------------------- the report
@@ -371,6 +492,10 @@ class VerifyReport:
     choices: ChoiceStats = field(default_factory=ChoiceStats)  # the fidelity figures (module doc)
     max_kl: float = MAX_MEAN_KL
     min_clear_agreement: float = MIN_CLEAR_AGREEMENT
+    decisions: DecisionStats = field(default_factory=DecisionStats)  # bundle's decisions vs reference's
+    min_clear_decisions: float = MIN_CLEAR_DECISIONS
+    reference_dtype: str = "fp32"  # what transformers ran in: fp32, or bf16 (REFERENCE_DTYPES)
+    kl_allowance: float = 0.0  # added to max_kl for a bf16 reference's own rounding
 
     @property
     def passed(self) -> bool:
@@ -379,16 +504,29 @@ class VerifyReport:
     def format(self) -> str:
         kind = self.quantization if self.weight_format in ("", self.quantization) else \
             f"{self.quantization} (weights {self.weight_format})"
-        lines = [f"bundle: {kind}, {self.n_prompts} prompts, {self.steps} greedy tokens each"]
+        lines = [f"bundle: {kind}, {self.n_prompts} prompts, {self.steps} greedy tokens each; reference: "
+                 f"transformers in {self.reference_dtype}"]
         lines += [f"  max abs diff {name:8s} {value:.3g}" for name, value in self.graph_diffs.items()]
+        if not self.graph_diffs:
+            lines.append(f"  graph diffs: not compared (a {self.reference_dtype} reference; they need fp32)")
         lines.append(f"  greedy tokens identical: {self.greedy_prompt_agreement:.1%} of prompts, "
                      f"{self.greedy_token_agreement:.1%} of tokens before the first divergence")
         if self.grammar_agreement is not None:
             lines.append(f"  bbox + action under the grammar identical: {self.grammar_agreement:.1%} "
                          f"of prompts (bundle side: {self.grammar_path}; reported, not judged)")
+        d = self.decisions
+        lines.append(d.format_line("all"))
+        clear = d.summary(only_clear=True)
+        judged = (f"pass >= {self.min_clear_decisions:.0%} within IoU >= {d.min_iou:g}, |d pan|, |d tilt| "
+                  f"<= {d.max_deg:g} deg, |d zoom| <= {d.max_zoom:g} units" if clear["n"]
+                  else "no prompt had every choice clear: not judged")
+        lines.append(d.format_line(f"where every reference choice is clear (>= {CLEAR_MARGIN:g} nats)",
+                                   only_clear=True) + f" ({judged})")
         c = self.choices
+        kl_pass = f"{self.max_kl:g}" if not self.kl_allowance else \
+            f"{self.max_kl:g} + {self.kl_allowance:g} for the {self.reference_dtype} reference's rounding"
         lines.append(f"  fidelity over {c.n} grammar choices: mean KL {c.mean_kl:.4f} "
-                     f"(pass <= {self.max_kl:g}), "
+                     f"(pass <= {kl_pass}), "
                      f"top-1 agreement {c.top1_agreement:.1%}; where the reference's choice is clear "
                      f"(margin >= {CLEAR_MARGIN:g} nats, {c.n_clear} choices): {c.clear_agreement:.1%} "
                      f"(pass >= {self.min_clear_agreement:.0%})")
@@ -419,75 +557,168 @@ def make_grammar(bundle: fmt.Bundle):
                          corner_separator=separator)
 
 
+REFERENCE_DTYPES = ("fp32", "bf16")
+# A bf16 reference rounds its own logits: KL(bf16 transformers || fp32 bundle) is not 0 even for an exact
+# fp32 bundle. Measured on the reference checkpoint and its fp32 bundle (8 prompts, 206 choices, AMD EPYC,
+# docs/bundle.md "Fidelity"): mean KL 0.0010, against 0.0000 with the fp32 reference. The allowance is
+# 1.5 times that, so the bound (0.0035) still catches int8 with full-range weights (0.0035 against an
+# fp32 reference, plus the rounding). Clear choices (>= 1 nat) stay judged as in fp32; at 7B bf16's
+# rounding has not been measured (--max-kl moves the bound).
+BF16_KL_ALLOWANCE = 0.0015
+
+
+@dataclass
+class _Reference:
+    """What transformers said for one prompt (computed before the bundle is loaded)."""
+
+    prompt: Prompt
+    image: np.ndarray
+    instruction: str
+    greedy: list[int]
+    answer: list[int]
+    decision: Any
+    at: list[int]
+    steps: list[np.ndarray]
+    logits: list[np.ndarray]
+
+
+def load_reference(model_dir, dtype: str, checkpoint=None):
+    """The checkpoint in `dtype` (fp32 or bf16). A given fp32 `checkpoint` is used as it is for fp32 and
+    copied for bf16 (it may be shared)."""
+    import copy
+    import dataclasses
+
+    import torch
+
+    from export.onnx_export import load_checkpoint
+
+    if dtype not in REFERENCE_DTYPES:
+        raise ValueError(f"reference dtype {dtype!r}: use one of {', '.join(REFERENCE_DTYPES)}")
+    torch_dtype = torch.float32 if dtype == "fp32" else torch.bfloat16
+    if checkpoint is None:
+        return load_checkpoint(model_dir, dtype=torch_dtype)
+    if checkpoint.model.dtype == torch_dtype:
+        return checkpoint
+    return dataclasses.replace(checkpoint, model=copy.deepcopy(checkpoint.model).to(torch_dtype))
+
+
 def verify_bundle(model_dir: str | Path, bundle_dir: str | Path, *, n_prompts: int = 20, steps: int = 24,
                   decode_steps: int = 4, max_diff: float = 1e-4, max_kl: float = MAX_MEAN_KL,
-                  min_clear_agreement: float = MIN_CLEAR_AGREEMENT, threads: int = 1, checkpoint=None,
+                  min_clear_agreement: float = MIN_CLEAR_AGREEMENT,
+                  min_clear_decisions: float = MIN_CLEAR_DECISIONS, min_iou: float = MIN_DECISION_IOU,
+                  max_delta_deg: float = MAX_DELTA_DEG, max_delta_zoom: float = MAX_DELTA_ZOOM_UNITS,
+                  reference_dtype: str = "fp32", threads: int = 1, checkpoint=None,
                   progress=None) -> VerifyReport:
     """Run `n_prompts` synthetic prompts through the checkpoint and the bundle; see the module doc.
 
-    `progress(line)`, when given, hears of the load and of each prompt as it finishes (a real
-    checkpoint takes minutes).
+    The reference side runs first, for every prompt; with `reference_dtype="bf16"` the model is then
+    freed before the bundle loads, and the bundle's graphs before the device's Runtime loads it again
+    for the decisions, so the peak is the largest of the three, not their sum (graph diffs, which need
+    both at once and fp32, are then not compared). `progress(line)`, when given, hears of
+    the load and of each prompt as it finishes (a real checkpoint takes minutes).
     """
-    from export.onnx_export import load_checkpoint
+    import gc
 
     say = progress or (lambda _line: None)
     bundle = fmt.Bundle.load(bundle_dir)
-    say(f"loading {model_dir} ...")
-    ckpt = checkpoint or load_checkpoint(model_dir)
+    say(f"loading {model_dir} ({reference_dtype}) ...")
+    ckpt = load_reference(model_dir, reference_dtype, checkpoint)
     model, tokenizer = ckpt.model, ckpt.tokenizer
     if int(model.lm_head.weight.shape[0]) != bundle.text.vocab_size:
         raise ValueError(f"{bundle_dir} has lm_head of {bundle.text.vocab_size} rows but {model_dir} has "
                          f"{model.lm_head.weight.shape[0]}: the bundle was not exported from this checkpoint")
-    ort_model = OrtBundle(bundle, threads=threads)
+    allowance = BF16_KL_ALLOWANCE if reference_dtype == "bf16" else 0.0
     report = VerifyReport(bundle.quantization, n_prompts, steps, weight_format=bundle.weight_format,
-                          max_kl=max_kl, min_clear_agreement=min_clear_agreement)
+                          max_kl=max_kl, min_clear_agreement=min_clear_agreement,
+                          decisions=DecisionStats(min_iou=min_iou, max_deg=max_delta_deg,
+                                                  max_zoom=max_delta_zoom),
+                          min_clear_decisions=min_clear_decisions, reference_dtype=reference_dtype,
+                          kl_allowance=allowance)
     grammar = make_grammar(bundle)
-    device = _device_decoder(bundle_dir, threads)
-    same_prompts = same_tokens = total_tokens = same_grammar = 0
     s = bundle.preprocess
-    for i in range(n_prompts):
-        t_prompt = time.perf_counter()
+    refs: list[_Reference] = []
+    for i in range(n_prompts):  # the reference side, every prompt
         image = synthetic_image(i, s.width, s.height)
         instruction = INSTRUCTIONS[i % len(INSTRUCTIONS)]
         prompt = make_prompt(bundle, tokenizer, image, instruction)
-        for name, value in graph_diffs(model, ort_model, prompt, decode_steps).items():
-            report.graph_diffs[name] = max(report.graph_diffs.get(name, 0.0), value)
-        ref, got = torch_greedy(model, prompt, steps), ort_greedy(ort_model, prompt, steps)
-        same_prompts += ref == got
-        same_tokens += _agreement(ref, got)
-        total_tokens += len(ref)
         answer = torch_greedy(model, prompt, GRAMMAR_MAX_TOKENS, grammar)
-        ref_g = _parse_or_none(grammar, answer)
-        for ref_logits, got_logits in choice_logits(model, ort_model, prompt, grammar, answer):
+        at, points = choice_points(grammar, answer)
+        refs.append(_Reference(prompt, image, instruction, torch_greedy(model, prompt, steps), answer,
+                               _parse_or_none(grammar, answer), at, points,
+                               torch_choice_logits(model, prompt, answer, at, points)))
+        say(f"reference [{i + 1}/{n_prompts}] {instruction!r}")
+    keep_model = reference_dtype == "fp32"  # graph diffs compare fp32 tensors, both sides at once
+    if not keep_model:
+        del model, ckpt
+        checkpoint = None
+        gc.collect()
+        say(f"reference done ({n_prompts} prompts); transformers freed, loading the bundle ...")
+    ort_model = OrtBundle(bundle, threads=threads)
+    same_prompts = same_tokens = total_tokens = 0
+    greedy: list[list[int]] = []
+    for ref in refs:  # the bundle's graphs, as transformers' were run
+        if keep_model:
+            for name, value in graph_diffs(model, ort_model, ref.prompt, decode_steps).items():
+                report.graph_diffs[name] = max(report.graph_diffs.get(name, 0.0), value)
+        got = ort_greedy(ort_model, ref.prompt, steps)
+        greedy.append(got)
+        same_prompts += ref.greedy == got
+        same_tokens += _agreement(ref.greedy, got)
+        total_tokens += len(ref.greedy)
+        for ref_logits, got_logits in zip(ref.logits, ort_choice_logits(ort_model, ref.prompt, ref.answer,
+                                                                        ref.at, ref.steps), strict=True):
             report.choices.add(ref_logits, got_logits)
-        if device is not None:  # the device's own path: edge.inference.runtime from the BGR frame
-            decision = device.decide(image[:, :, ::-1].copy(), instruction)
+    if not keep_model:  # one copy of the bundle at a time: the device's Runtime loads its own
+        ort_model = None
+        gc.collect()
+    device = _device_decoder(bundle_dir, threads)
+    if device is None and ort_model is None:  # no edge.inference.runtime: decide with the graphs here
+        ort_model = OrtBundle(bundle, threads=threads)
+    same_grammar = 0
+    for i, ref in enumerate(refs):  # the decisions, by the device's own path
+        t_prompt = time.perf_counter()
+        if device is not None:  # edge.inference.runtime from the BGR frame
+            decision = device.decide(ref.image[:, :, ::-1].copy(), ref.instruction)
             got_g = (tuple(decision.bbox_model), decision.model_action)
         else:
-            got_g = _parse_or_none(grammar, ort_greedy(ort_model, prompt, GRAMMAR_MAX_TOKENS, grammar))
-        same_grammar += ref_g == got_g
-        say(f"[{i + 1}/{n_prompts}] {instruction!r}: greedy tokens {'same' if ref == got else 'differ'}, "
-            f"bbox + action {'same' if ref_g == got_g else 'differ'} "
-            f"({time.perf_counter() - t_prompt:.1f} s)")
+            got_g = _parse_or_none(grammar, ort_greedy(ort_model, ref.prompt, GRAMMAR_MAX_TOKENS, grammar))
+        same_grammar += ref.decision == got_g
+        delta = DecisionDelta.between(ref.decision, got_g, clear=all(is_clear(x) for x in ref.logits))
+        report.decisions.deltas.append(delta)
+        iou_text = "incomplete" if delta.iou is None else f"IoU {delta.iou:.2f}"
+        say(f"[{i + 1}/{n_prompts}] {ref.instruction!r}: greedy tokens "
+            f"{'same' if ref.greedy == greedy[i] else 'differ'}, bbox + action "
+            f"{'same' if ref.decision == got_g else 'differ'} ({iou_text}"
+            f"{', clear' if delta.clear else ''}; {time.perf_counter() - t_prompt:.1f} s)")
     report.greedy_prompt_agreement = same_prompts / n_prompts
     report.greedy_token_agreement = same_tokens / max(total_tokens, 1)
     report.grammar_agreement = same_grammar / n_prompts
     device_path = "edge.inference.runtime.Runtime.decide"
     report.grammar_path = device_path if device is not None else "export.verify.ort_greedy"
+    judge(report, max_diff)
+    return report
+
+
+def judge(report: VerifyReport, max_diff: float = 1e-4) -> None:
+    """Append to `report.failures` every threshold the measured figures miss (see the module doc)."""
     c = report.choices
-    if c.mean_kl > max_kl:
-        report.failures.append(f"mean KL {c.mean_kl:.4f} > {max_kl:g}")
-    if c.clear_agreement < min_clear_agreement:
+    bound = report.max_kl + report.kl_allowance
+    if c.mean_kl > bound:
+        report.failures.append(f"mean KL {c.mean_kl:.4f} > {bound:g}")
+    if c.clear_agreement < report.min_clear_agreement:
         report.failures.append(f"clear-margin top-1 agreement {c.clear_agreement:.1%} "
-                               f"< {min_clear_agreement:.0%}")
-    if bundle.quantization == "fp32":
+                               f"< {report.min_clear_agreement:.0%}")
+    clear = report.decisions.summary(only_clear=True)
+    if clear["n"] and clear["agree"] < report.min_clear_decisions:
+        report.failures.append(f"decisions within tolerance on {clear['agree']:.0%} of the {clear['n']} "
+                               f"clear prompts < {report.min_clear_decisions:.0%}")
+    if report.quantization == "fp32":
         for name, value in report.graph_diffs.items():
             if value > max_diff:
                 report.failures.append(f"{name} max abs diff {value:.3g} > {max_diff:g}")
-        if report.greedy_prompt_agreement < 1.0:
+        if report.greedy_prompt_agreement < 1.0 and report.reference_dtype == "fp32":  # bf16 rounds ties
             report.failures.append(f"fp32 greedy tokens differ on {1 - report.greedy_prompt_agreement:.0%} "
                                    f"of prompts")
-    return report
 
 
 def failure_hints(report: VerifyReport) -> list[str]:
@@ -502,6 +733,9 @@ def failure_hints(report: VerifyReport) -> list[str]:
         hints.append("graph diff: an fp32 graph computes something else than PyTorch; rebuild with "
                      "another --exporter (streamed/torchscript/dynamo) and compare; report it with the "
                      "manifest's versions")
+    if "decisions within tolerance" in text:
+        hints.append("decisions: where transformers decides clearly, the bundle's box or action lands "
+                     "elsewhere; the format moves what the camera does: try `--weights nbits8` or fp32")
     if "greedy tokens differ" in text:
         hints.append("greedy tokens: near-tie logits flip a free-text token; it matters only if "
                      "bbox + action disagree too")
