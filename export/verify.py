@@ -20,8 +20,9 @@ For each synthetic prompt (a generated image at the bundle's model input size + 
 
 - decisions (what the camera does): the bundle's own decision (the device's path, free-running) against
   transformers' constrained one, per prompt: box IoU against the reference's box and |delta| of pan, tilt
-  and zoom. Judged on the prompts whose every grammar choice transformers made clearly (a near-tie
-  anywhere lets a digit flip and what follows change, through no fault of the format): at least
+  and zoom. Judged on the prompts transformers decided clearly (every choice clear, or its runner-up
+  there would move the decision no further than the tolerances: `decided_clearly`; a near-tie that
+  could move it further lets the bundle flip it through no fault of the format): at least
   `min_clear_decisions` of them within the tolerances (`DecisionStats`); the rest are reported.
 
 The reference runs first for every prompt, then the bundle. In fp32 (the default) transformers stays
@@ -395,8 +396,9 @@ def is_clear(ref_logits: np.ndarray) -> bool:
 # ---------------------------------------------------------------------------- decisions
 # A decision of the bundle agrees with the reference's when its box overlaps the reference's box by
 # IoU >= MIN_DECISION_IOU and each action axis is within MAX_DELTA_DEG / MAX_DELTA_ZOOM_UNITS. Judged on
-# the prompts whose every grammar choice the reference made clearly (a near-tie anywhere lets one
-# digit flip and the rest follow, with no fault of the bundle); MIN_CLEAR_DECISIONS of those must agree.
+# the prompts the reference decided clearly (`decided_clearly`: no near-tie whose runner-up would move
+# its decision past these tolerances; such a near-tie lets the bundle flip it with no fault of the
+# format); MIN_CLEAR_DECISIONS of those must agree.
 # The box: the eval's IoU > 0.5 hit; the action: 10 steps of the 0.1-degree pan/tilt resolution (the
 # vocabulary's smallest place), and 5% of the 999-unit zoom range.
 MIN_DECISION_IOU = 0.5
@@ -474,6 +476,26 @@ class DecisionStats:
                 + (f"; {s['incomplete']} incomplete" if s["incomplete"] else ""))
 
 
+def decided_clearly(grammar, answer: list[int], decision, at: list[int], steps: list[np.ndarray],
+                    logits: list[np.ndarray], stats: DecisionStats) -> bool:
+    """Did transformers decide this prompt clearly? Every choice it made is clear, or its runner-up
+    there would have moved the decision no further than the tolerances (a near-tie between two last
+    digits is not a doubt about where to look). A runner-up the grammar cannot finish the rest of the
+    answer after counts as a doubt."""
+    if not _is_decision(decision):
+        return False
+    for j, allowed, ref_logits in zip(at, steps, logits, strict=True):
+        if is_clear(ref_logits):
+            continue
+        order = np.argsort(np.asarray(ref_logits, np.float64))
+        swapped = [*answer[:j], int(allowed[order[-2]]), *answer[j + 1:]]
+        other = _parse_or_none(grammar, swapped)
+        if not DecisionDelta.between(decision, other, clear=True).agrees(stats.min_iou, stats.max_deg,
+                                                                         stats.max_zoom):
+            return False
+    return True
+
+
 # ---------------------------------------------------------------------------- the report
 @dataclass
 class VerifyReport:
@@ -519,9 +541,9 @@ class VerifyReport:
         clear = d.summary(only_clear=True)
         judged = (f"pass >= {self.min_clear_decisions:.0%} within IoU >= {d.min_iou:g}, |d pan|, |d tilt| "
                   f"<= {d.max_deg:g} deg, |d zoom| <= {d.max_zoom:g} units" if clear["n"]
-                  else "no prompt had every choice clear: not judged")
-        lines.append(d.format_line(f"where every reference choice is clear (>= {CLEAR_MARGIN:g} nats)",
-                                   only_clear=True) + f" ({judged})")
+                  else "no prompt was decided clearly: not judged")
+        lines.append(d.format_line("where the reference decided clearly (no near-tie that could move it "
+                                   "past the tolerances)", only_clear=True) + f" ({judged})")
         c = self.choices
         kl_pass = f"{self.max_kl:g}" if not self.kl_allowance else \
             f"{self.max_kl:g} + {self.kl_allowance:g} for the {self.reference_dtype} reference's rounding"
@@ -683,7 +705,9 @@ def verify_bundle(model_dir: str | Path, bundle_dir: str | Path, *, n_prompts: i
         else:
             got_g = _parse_or_none(grammar, ort_greedy(ort_model, ref.prompt, GRAMMAR_MAX_TOKENS, grammar))
         same_grammar += ref.decision == got_g
-        delta = DecisionDelta.between(ref.decision, got_g, clear=all(is_clear(x) for x in ref.logits))
+        clear = decided_clearly(grammar, ref.answer, ref.decision, ref.at, ref.steps, ref.logits,
+                                report.decisions)
+        delta = DecisionDelta.between(ref.decision, got_g, clear=clear)
         report.decisions.deltas.append(delta)
         iou_text = "incomplete" if delta.iou is None else f"IoU {delta.iou:.2f}"
         say(f"[{i + 1}/{n_prompts}] {ref.instruction!r}: greedy tokens "

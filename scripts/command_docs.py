@@ -34,6 +34,14 @@ def _clis() -> list[tuple[str, click.Command]]:
     return [("eyevla-edge", edge_main), ("eyevla-export", export_main)]
 
 
+def _context(command: click.Command, name: str, parent: click.Context | None) -> click.Context:
+    """The context the CLI itself would give `command` (its context_settings: `-h` too), at WIDTH.
+    (click caches each command's help option from the first context that asks for it, so a context
+    without the settings would make the output depend on what ran before.)"""
+    settings = {**command.context_settings, "max_content_width": WIDTH, "terminal_width": WIDTH}
+    return click.Context(command, info_name=name, parent=parent, **settings)
+
+
 def _walk(command: click.Command, ctx: click.Context):
     """(context, command) for `command` and every visible subcommand under it, depth first."""
     yield ctx, command
@@ -42,15 +50,14 @@ def _walk(command: click.Command, ctx: click.Context):
             sub = command.get_command(ctx, name)
             if sub is None or sub.hidden:
                 continue
-            yield from _walk(sub, click.Context(sub, info_name=name, parent=ctx, max_content_width=WIDTH,
-                                                terminal_width=WIDTH))
+            yield from _walk(sub, _context(sub, name, ctx))
 
 
 def render() -> str:
     """The whole of docs/commands.md."""
     parts = [HEADER]
     for prog, cli in _clis():
-        root = click.Context(cli, info_name=prog, max_content_width=WIDTH, terminal_width=WIDTH)
+        root = _context(cli, prog, None)
         for ctx, command in _walk(cli, root):
             level = "##" if ctx is root else "###"
             parts.append(f"{level} `{ctx.command_path}`\n\n```\n{command.get_help(ctx).rstrip()}\n```\n")

@@ -25,6 +25,8 @@ def test_the_command_reference_is_the_clis_own_help():
                     "eyevla-export build"):
         assert f"`{command}`" in made
     assert "build-streamed" not in made  # hidden commands stay out
+    sections = made.count("\n## ") + made.count("\n### ")
+    assert made.count("-h, --help") == sections  # each command's help as the CLI gives it (its -h too)
     assert "docs/commands.md" in (ROOT / "README.md").read_text(encoding="utf-8")
 
 

@@ -116,3 +116,53 @@ def test_verify_cli_prints_decision_deltas_beside_the_kl(tiny_checkpoint, tiny_b
     bf16 = CliRunner().invoke(export_cli, [*args, "--reference-dtype", "bf16"])
     assert bf16.exit_code == 0, bf16.output
     assert "transformers in bf16" in bf16.output and "decisions, all (2 prompts)" in bf16.output
+
+
+def _walk(grammar, rng):
+    """A complete answer the grammar allows (random legal choices), its choices and legal ids there."""
+    state, answer = grammar.initial_state(), []
+    while not grammar.is_done(state):
+        forced = grammar.forced_run(state)
+        for token in forced or [int(rng.choice(grammar.allowed_ids(state)))]:
+            state = grammar.advance(state, token)
+            answer.append(token)
+    at, steps = v.choice_points(grammar, answer)
+    return answer, at, steps
+
+
+def test_a_prompt_is_decided_clearly_unless_a_near_tie_could_move_the_decision_past_the_tolerances():
+    from edge.inference.bundle import Bundle
+    from edge.inference.reference import resolve_bundle
+
+    grammar = v.make_grammar(Bundle.load(resolve_bundle("reference"), verify_hashes=False))
+    stats = v.DecisionStats()
+    answer, at, steps = _walk(grammar, np.random.default_rng(3))
+    decision = v._parse_or_none(grammar, answer)
+    assert v._is_decision(decision) and len(at) > 5
+
+    def logits(tie_at: set[int], runner_up: dict[int, int] | None = None):
+        out = []
+        for k, (j, allowed) in enumerate(zip(at, steps, strict=True)):
+            x = np.zeros(len(allowed))
+            x[list(allowed).index(answer[j])] = 5.0  # the reference's choice, clear by 5 nats
+            if k in tie_at:
+                second = (runner_up or {}).get(k, next(i for i, t in enumerate(allowed) if t != answer[j]))
+                x[second] = 4.9
+            out.append(x)
+        return out
+
+    assert v.decided_clearly(grammar, answer, decision, at, steps, logits(set()), stats)
+    assert not v.decided_clearly(grammar, answer, decision, at, steps, logits(set(range(len(at)))), stats)
+    # a near-tie whose runner-up moves the decision only a little (a box's last digit): still clear
+    small = None
+    for k, (j, allowed) in enumerate(zip(at, steps, strict=True)):
+        for i, token in enumerate(allowed):
+            other = v._parse_or_none(grammar, [*answer[:j], int(token), *answer[j + 1:]])
+            if token != answer[j] and v.DecisionDelta.between(decision, other, True).agrees(0.9, 0.2, 5):
+                small = (k, i)
+                break
+        if small:
+            break
+    assert small is not None
+    assert v.decided_clearly(grammar, answer, decision, at, steps, logits({small[0]}, {small[0]: small[1]}),
+                             stats)
