@@ -188,9 +188,10 @@ def build(model_dir: str, out: str, weights: str | None, embed: str | None, bloc
 @click.option("--max-delta-zoom", type=float, default=MAX_DELTA_ZOOM_UNITS, show_default=True,
               help="Decision tolerance: |zoom| difference, raw zoom units.")
 @click.option("--reference-dtype", type=click.Choice(REFERENCE_DTYPES), default="fp32", show_default=True,
-              help="What transformers runs in. bf16: half the memory (a 7B checkpoint in about 15 GB "
-                   "instead of 30), freed before the bundle loads; graph diffs are then not compared and "
-                   "the KL bound allows for bf16's own rounding.")
+              help="What transformers runs in. bf16: for a checkpoint stored in bf16 (as a 7B is), "
+                   "about half the memory (a 7B in about 15 GB instead of 30), freed before the bundle "
+                   "loads; graph diffs are then not compared and the KL bound allows for bf16's own "
+                   "rounding.")
 @click.option("--threads", type=int, default=1, show_default=True)
 def verify(model_dir: str, bundle_dir: str, n_prompts: int, steps: int, max_diff: float,
            max_kl: float, min_clear_agreement: float, min_clear_decisions: float, min_iou: float,
