@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from firmware_bridge.modbus.mount import ModbusMount
     from firmware_bridge.modbus.profile import AxisDrive, DriveProfile
 
-__all__ = ["open_grbl_mount", "open_modbus_mount", "open_mount"]
+__all__ = ["open_grbl_mount", "open_modbus_mount", "open_mount", "open_onvif_mount"]
 
 
 def open_mount(url: str, bridge: str = "grbl", limits: SoftLimits | None = None, **opts: Any) -> Mount:
@@ -29,14 +29,17 @@ def open_mount(url: str, bridge: str = "grbl", limits: SoftLimits | None = None,
     url: a device path (`/dev/ttyUSB0`, `/dev/serial/by-id/...`), a pseudo-terminal path, any
     pyserial URL, or `sim://` (GRBL bridge only: an in-process mock firmware on a pty; its query
     string sets mock options, e.g. `sim://?rate=60000&accel=20000`; the mount's `.simulator` is the
-    mock). bridge: "grbl" or "modbus" (Modbus URLs are defined by `firmware_bridge.modbus`).
+    mock). bridge: "grbl", "modbus" (Modbus URLs are defined by `firmware_bridge.modbus`) or "onvif"
+    (`onvif://[USER@]HOST[:PORT]`, an ONVIF PTZ camera: `open_onvif_mount`).
     opts: backend options (e.g. baudrate, timeouts); unknown ones raise MountConfigError.
     """
     if bridge == "grbl":
         return open_grbl_mount(url, limits=limits, **opts)
     if bridge == "modbus":
         return open_modbus_mount(url, limits=limits, **opts)
-    raise MountConfigError(f"unknown bridge {bridge!r}: use 'grbl' or 'modbus'")
+    if bridge == "onvif":
+        return open_onvif_mount(url, limits=limits, **opts)
+    raise MountConfigError(f"unknown bridge {bridge!r}: use 'grbl', 'modbus' or 'onvif'")
 
 
 # ---- GRBL ------------------------------------------------------------------------------------------
@@ -56,6 +59,33 @@ def open_grbl_mount(url: str, limits: SoftLimits | None = None, **opts: Any) -> 
     except BaseException:
         simulator.close()  # safe twice: GrblMount.open closes it itself once it owns it
         raise
+
+
+# ---- ONVIF -----------------------------------------------------------------------------------------
+ONVIF_OPTS = ("password_file", "password", "units", "state_dir")
+
+
+def open_onvif_mount(url: str, limits: SoftLimits | None = None, **opts: Any) -> Mount:
+    """Open an ONVIF PTZ camera (what `open_mount(url, bridge="onvif")` calls).
+
+    url: `onvif://[USER@]HOST[:PORT][?profile=TOKEN&timeout_s=5]` (`firmware_bridge.onvif.address`).
+    opts: password_file (its first line is the password; else $EYEVLA_ONVIF_PASSWORD), password (for
+    callers that hold it already; never from a command line), units (a calibration's `units` map), state_dir.
+    """
+    from firmware_bridge.onvif.address import parse_onvif_url, read_password
+    from firmware_bridge.onvif.link import OnvifLink
+    from firmware_bridge.onvif.mount import OnvifMount
+
+    unknown = sorted(set(opts) - set(ONVIF_OPTS))
+    if unknown:
+        raise MountConfigError(f"unknown ONVIF option(s) {unknown}: use {', '.join(ONVIF_OPTS)}")
+    address = parse_onvif_url(url)
+    password = opts.get("password")
+    if password is None:
+        password = read_password(opts.get("password_file"))
+    link = OnvifLink(address, password)
+    link.connect()
+    return OnvifMount(link, limits=limits, units=opts.get("units"), state_dir=opts.get("state_dir"))
 
 
 # ---- Modbus ----------------------------------------------------------------------------------------

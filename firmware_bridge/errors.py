@@ -11,6 +11,7 @@ for "anything the mount said no to"; the subclasses let callers react to one cau
     ├── FirmwareAlarm                        the firmware is in an alarm (`ALARM:N`); position may be lost
     │   └── HomingError                      the homing cycle failed (ALARM:6..9) or is refused
     ├── ConnectionLost                       the port went away (cable pulled, pty closed)
+    ├── AuthenticationFailed                 a network device refused the user or password (ONVIF)
     └── MountTimeout (also TimeoutError)     no reply / not idle in time
         └── NoResponse                       nothing firmware-like answered at all
 """
@@ -84,6 +85,10 @@ class HomingError(FirmwareAlarm):
 
 class ConnectionLost(MountError):
     """The serial link went away. No position is reported as current after this."""
+
+
+class AuthenticationFailed(MountError):
+    """A network mount (an ONVIF camera) refused the user or the password. Never names the password."""
 
 
 class PortBusy(ConnectionLost):

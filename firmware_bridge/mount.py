@@ -26,8 +26,10 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from firmware_bridge.continuous import DEFAULT_DEADMAN_S, DeadMan, check_velocities
 from firmware_bridge.deadlines import Deadline, MotionEstimate
 from firmware_bridge.errors import (
+    AuthenticationFailed,
     ConnectionLost,
     FirmwareAlarm,
     FirmwareError,
@@ -43,6 +45,7 @@ from firmware_bridge.errors import (
 
 __all__ = [
     "AXES",
+    "AuthenticationFailed",
     "AxisLimits",
     "ConnectionLost",
     "Deadline",
@@ -269,6 +272,7 @@ class Mount(abc.ABC):
         self._homed: dict[str, bool] = dict.fromkeys(AXES, False)
         self._lock = threading.RLock()
         self.home_pose = Pose()  # where `home()` leaves the mount (each axis clamped into the limits)
+        self._deadman = DeadMan()  # ends a continuous move that is not renewed in time
 
     # ---- limits and homing flags -------------------------------------------------------------
     @property
@@ -338,6 +342,7 @@ class Mount(abc.ABC):
         if not names:
             raise MountConfigError("home: no axes given: pass None for all, or some of pan, tilt, zoom")
         with self._lock:
+            self.end_continuous()
             started = time.monotonic()
             self._home_axes(names, self.homing_deadline(names) if timeout is None else timeout)
             if to_home_pose:
@@ -421,10 +426,60 @@ class Mount(abc.ABC):
         checked = self.check_target(target, moving=moving, clamp=clamp)
         if not moving:
             return MoveResult(target=checked.target, pose=self.position() if wait else None)
+        self.end_continuous()  # a move replaces a continuous one: never two targets at once
         deadline = self.move_deadline(checked.target, start) if timeout is None else timeout
         self._move_to_checked(checked.target, moving)
         pose = self.wait_idle(deadline) if wait else None
         return MoveResult(target=checked.target, clamped=checked.clamped, pose=pose, deadline=deadline)
+
+    # ---- continuous moves and presets (every backend: they are built on the moves above) -----------
+    def continuous(self, pan: float = 0.0, tilt: float = 0.0, zoom: float = 0.0, *,
+                   timeout_s: float = DEFAULT_DEADMAN_S) -> MoveResult:
+        """Move at velocities given as fractions of each axis's top speed, in [-1, 1] (sign: direction in
+        mount coordinates; 0: that axis stays). The motion heads for the soft limit on each moving axis
+        and stops there at the latest, or when `timeout_s` passes without another `continuous` call (the
+        dead-man), or at `stop()`, `end_continuous()` or any other move. Returns at once; the result's
+        target is the limit pose the motion heads for."""
+        velocities = check_velocities(pan, tilt, zoom, timeout_s)
+        moving = [a for a in AXES if velocities[a] != 0.0]
+        with self._lock:
+            if not moving:
+                self.end_continuous()
+                return MoveResult(target=self.position())
+            here = self.position()
+            ends = {a: (self._limits.axis(a).max if velocities[a] > 0 else self._limits.axis(a).min)
+                    for a in moving}
+            target = Pose(*(ends.get(a, here.value(a)) for a in AXES))
+            checked = self.check_target(target, moving=moving)
+            self._continuous_checked(checked.target, moving, {a: abs(velocities[a]) for a in moving})
+            self._deadman.arm(float(timeout_s), self._deadman_expired)
+            return MoveResult(target=checked.target)
+
+    @property
+    def continuous_active(self) -> bool:
+        """Whether a continuous move is running (armed and not yet ended)."""
+        return self._deadman.active
+
+    def end_continuous(self) -> bool:
+        """End a running continuous move (stop, wait until idle); False when none was running."""
+        if not self._deadman.disarm():
+            return False
+        self.stop()
+        self.wait_idle(self.move_deadline(self.position()))
+        return True
+
+    def cancel_continuous(self) -> bool:
+        """Forget a running continuous move's dead-man without stopping (the caller stops the mount
+        itself, e.g. `/v1/stop` from another thread); False when none was running."""
+        return self._deadman.disarm()
+
+    def _deadman_expired(self) -> None:
+        self.stop()  # from the timer's thread: stop() is documented safe from any thread
+
+    def _continuous_checked(self, target: Pose, moving: list[str], speeds: Mapping[str, float]) -> None:
+        """Start motion towards an already checked target at `speeds` (fractions of each axis's top speed).
+        This default moves at the backend's normal speed; backends with speed control override it."""
+        self._move_to_checked(target, moving)
 
     # ---- how long motion takes (the deadlines of every wait) -------------------------------------
     def motion_estimate(self, target: Pose, start: Pose | None = None) -> MotionEstimate | None:

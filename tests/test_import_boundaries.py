@@ -30,7 +30,8 @@ FORBIDDEN = {
 # What each layer may import from the project besides itself; an entry allows that module and every
 # module under it. A layer is a subpackage or a module; a module belongs to its longest layer name.
 CORE = {"edge.actions", "edge.geometry", "edge.frames"}
-FW_BASE = {"firmware_bridge.errors", "firmware_bridge.deadlines", "firmware_bridge.mount"}
+FW_BASE = {"firmware_bridge.errors", "firmware_bridge.deadlines", "firmware_bridge.mount",
+           "firmware_bridge.continuous"}
 LAYERS: dict[str, set[str]] = {
     # edge/: core, then inference / sim / camera / calibration, then daemon, then the CLI on top
     "edge.actions": set(),
@@ -49,12 +50,16 @@ LAYERS: dict[str, set[str]] = {
     "firmware_bridge.errors": set(),
     "firmware_bridge.ports": set(),
     "firmware_bridge.deadlines": {"firmware_bridge.errors"},
-    "firmware_bridge.mount": {"firmware_bridge.errors", "firmware_bridge.deadlines"},
+    "firmware_bridge.continuous": {"firmware_bridge.errors"},
+    "firmware_bridge.mount": {"firmware_bridge.errors", "firmware_bridge.deadlines", "firmware_bridge.continuous"},
+    # presets are built on the Mount interface (above it); their file is written like the Grbl state files
+    "firmware_bridge.presets": FW_BASE | {"firmware_bridge.grbl.state_file"},
+    "firmware_bridge.onvif": FW_BASE,
     "firmware_bridge.grbl": FW_BASE | {"firmware_bridge.ports"},
     "firmware_bridge.modbus": FW_BASE | {"firmware_bridge.ports"},
     "firmware_bridge.mock": FW_BASE | {"firmware_bridge.grbl.protocol", "firmware_bridge.modbus.profile"},
     "firmware_bridge.connect": FW_BASE | {"firmware_bridge.grbl", "firmware_bridge.modbus",
-                                          "firmware_bridge.mock"},
+                                          "firmware_bridge.mock", "firmware_bridge.onvif"},
     "firmware_bridge.modbus_sim": FW_BASE | {"firmware_bridge.connect", "firmware_bridge.mock",
                                              "firmware_bridge.modbus"},
     "firmware_bridge": {"firmware_bridge.mount", "firmware_bridge.connect", "firmware_bridge.ports",

@@ -86,6 +86,9 @@ class Calibration:
     sweep_samples: list[dict[str, Any]] = field(default_factory=list)
     check: dict[str, float] = field(default_factory=dict)
     methods: dict[str, Any] = field(default_factory=dict)  # per stage: how it was measured, and extent
+    # An ONVIF camera's map from its normalized spaces to mount units (firmware_bridge.onvif.units); {}
+    # for stepper mounts, whose firmware counts in mount units already.
+    units: dict[str, float] = field(default_factory=dict)
 
     def camera_model(self):
         """The lens model as an `edge.geometry.CameraModel`."""
@@ -115,6 +118,7 @@ class Calibration:
             "sweep_samples": list(self.sweep_samples),
             "check": dict(self.check),
             "methods": dict(self.methods),
+            **({"units": dict(self.units)} if self.units else {}),
         }
 
     @classmethod
@@ -141,7 +145,7 @@ class Calibration:
         for key in ("camera", "soft_limits"):
             if not isinstance(data.get(key), Mapping):
                 raise fail(f"'{key}'", "must be an object")
-        for key in ("firmware", "travel", "backlash", "measurements", "check", "methods"):
+        for key in ("firmware", "travel", "backlash", "measurements", "check", "methods", "units"):
             if not isinstance(data.get(key, {}), Mapping):
                 raise fail(f"'{key}'", "must be an object")
         measurements: dict[str, Measurement] = {}
@@ -179,6 +183,7 @@ class Calibration:
             sweep_samples=[dict(r) for r in data.get("sweep_samples", [])],
             check=dict(data.get("check", {})),
             methods=dict(data.get("methods", {})),
+            units=dict(data.get("units", {})),
         )
         # The nested objects are checked by their own classes, so a bad value fails at load time.
         for key, build in (("soft_limits", cal.limits), ("camera", cal.camera_model)):

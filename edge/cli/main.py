@@ -40,6 +40,11 @@ from edge.cli.mount import COMMANDS as _mount_commands  # noqa: E402 - registere
 for _command in _mount_commands:
     main.add_command(_command)
 
+from edge.cli.motion import COMMANDS as _motion_commands  # noqa: E402 - registered after main exists
+
+for _command in _motion_commands:
+    main.add_command(_command)
+
 from edge.cli.infer import infer  # noqa: E402 - registered after main exists
 
 main.add_command(infer)

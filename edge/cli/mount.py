@@ -22,8 +22,8 @@ _port_option = click.option(
     "Env: EYEVLA_PORT.",
 )
 _bridge_option = click.option(
-    "--bridge", type=click.Choice(["grbl", "modbus"]), default="grbl", show_default=True,
-    help="Firmware protocol.",
+    "--bridge", type=click.Choice(["grbl", "modbus", "onvif"]), default="grbl", show_default=True,
+    help="Firmware protocol (onvif: --port onvif://[USER@]HOST[:PORT], password in $EYEVLA_ONVIF_PASSWORD).",
 )  # fmt: skip
 _baud_option = click.option("--baud", type=int, default=None, help="Serial baud rate (GRBL default 115200).")
 _limits_option = click.option(
@@ -61,6 +61,9 @@ def load_soft_limits(path: str | None) -> Any:
 def port_bridge_problem(port: str | None, bridge: str | None) -> str | None:
     """What is wrong with a port/bridge pair that the opener would only call an unknown protocol: a
     `tcp://` address is a Modbus TCP gateway, which needs `--bridge modbus`. None when they fit."""
+    if port and port.lower().startswith("onvif://") and (bridge or "grbl") != "onvif":
+        return (f"--port {port} is an ONVIF camera, but the bridge is {bridge or 'grbl'}; add --bridge onvif "
+                f"(bridge = \"onvif\" in edge.toml)")
     if port and port.lower().startswith("tcp://") and (bridge or "grbl") != "modbus":
         return (f"--port {port} is a Modbus TCP address, but the bridge is {bridge or 'grbl'}; add "
                 f"--bridge modbus (bridge = \"modbus\" in edge.toml), or give a serial port for Grbl")

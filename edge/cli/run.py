@@ -151,9 +151,14 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
         log_event("calibration_loaded", path=config.calibration, unit=cal.unit_id)
 
     limits = config.soft_limits(limits)
+    mount_opts: dict[str, Any] = {}
+    if config.bridge == "onvif":  # the password never travels in the config object or the command line
+        mount_opts["password_file"] = config.password_file
+        if config.calibration and cal.units:
+            mount_opts["units"] = cal.units
 
     def mount_factory():
-        return open_mount(config.port, bridge=config.bridge, limits=limits)
+        return open_mount(config.port, bridge=config.bridge, limits=limits, **mount_opts)
 
     service_box: list[Any] = []
     camera = None
@@ -167,7 +172,10 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
         service.open_mount()
         notifier.status("opening the camera")
         is_sim = str(config.camera).startswith("sim:")
-        camera = open_camera(config.camera, pose_source=_pose_source(service) if is_sim else None)
+        if str(config.camera).startswith("onvif"):
+            camera = _onvif_camera(service, config)
+        else:
+            camera = open_camera(config.camera, pose_source=_pose_source(service) if is_sim else None)
         if camera_model is None and is_sim:
             service.camera_model = camera.camera_model  # no calibration: the virtual camera's truth
 
@@ -185,6 +193,19 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
         _close_all(service_box, camera, recorder, live)
         raise click.ClickException(f"start-up failed: {exc}") from None
     return Daemon(config, service, server, camera, notifier, recorder, live)
+
+
+def _onvif_camera(service: Any, config: Any) -> Any:
+    """`--camera onvif` (the profile's RTSP stream, else its snapshots) or `onvif:snapshot`."""
+    from edge.camera.snapshot import open_onvif_camera
+    from firmware_bridge.onvif.address import read_password
+
+    if config.camera not in ("onvif", "onvif:snapshot"):
+        raise ValueError(f"camera {config.camera!r}: use onvif (stream, else snapshots) or onvif:snapshot")
+    link = getattr(service.mount, "link", None)
+    if link is None:
+        raise ValueError("--camera onvif needs --bridge onvif (the camera's picture comes from its mount)")
+    return open_onvif_camera(link, read_password(config.password_file), prefer_stream=config.camera == "onvif")
 
 
 def _close_all(service_box: list[Any], camera: Any, recorder: Any, live: Any) -> None:
@@ -246,8 +267,13 @@ class _Numbers(click.ParamType):
 
 @click.command("run")
 @click.option("--port", help="Mount port: /dev/ttyUSB0, /dev/serial/by-id/..., a pty, or sim:// (mock).")
-@click.option("--bridge", type=click.Choice(["grbl", "modbus"]), help="Firmware bridge  [default: grbl]")
-@click.option("--camera", help="Camera: index, device, file, URL, GStreamer pipeline, sim:...  [default: 0]")
+@click.option("--bridge", type=click.Choice(["grbl", "modbus", "onvif"]),
+              help="Firmware bridge (onvif: --port onvif://[USER@]HOST[:PORT])  [default: grbl]")
+@click.option("--password-file", type=click.Path(dir_okay=False),
+              help="--bridge onvif: file whose first line is the camera's password  [default: "
+                   "$EYEVLA_ONVIF_PASSWORD, else none]")
+@click.option("--camera", help="Camera: index, device, file, URL, GStreamer pipeline, sim:..., onvif (the ONVIF "
+                               "mount's stream, else its snapshots), onvif:snapshot  [default: 0]")
 @click.option("--bundle", type=click.Path(file_okay=False),
               help="Model bundle directory, or 'reference' (the shipped model, trained on generated scenes).")
 @click.option("--calibration", type=click.Path(dir_okay=False), help="Calibration JSON (limits, camera).")

@@ -5,7 +5,11 @@
     GET  /v1/status      mount state, pose, limits, queue
     POST /v1/home        {axes: ["pan", ...]}  (reopens a lost link first)
     POST /v1/move        {pan_deg, tilt_deg, zoom_units, relative=false, clamp=false}
-    POST /v1/stop        stop now; aborts the current request
+    POST /v1/stop        stop now; aborts the current request (and ends a continuous move)
+    POST /v1/continuous  {pan, tilt, zoom (velocities, fractions of top speed in [-1, 1]), timeout_s=1}
+                         moves until the soft limits, stop, or timeout_s without a renewal (dead-man)
+    GET  /v1/presets     the saved poses; POST /v1/presets {name} saves the current pose
+    POST /v1/presets/NAME/goto   move there (clamped to today's soft limits); DELETE /v1/presets/NAME
     POST /v1/label       {look_id, box: [x1, y1, x2, y2] | null, verdict}  a recorded look's label
     GET  /healthz        200 while the service loop runs (no token needed)
     GET  /metrics        Prometheus text (no token needed)
@@ -22,7 +26,6 @@ import contextlib
 import hmac
 import http.client
 import json
-import math
 import os
 import socket
 import stat
@@ -31,10 +34,12 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
+from edge.daemon.api_fields import ApiError, _bool, _choice, _deadline, _fields, _number
 from edge.daemon.config import ACTION_SOURCES, START_POSES, EdgeConfig, Listen
 from edge.daemon.errors import BadRequest, Busy, ServiceError
 from edge.daemon.logs import log_event
 from edge.daemon.looks import check_max_looks
+from edge.daemon.motion_api import parse_continuous, preset_request
 
 AXES = ("pan", "tilt", "zoom")
 MOVE_KEYS = {"pan_deg", "tilt_deg", "zoom_units"}
@@ -46,55 +51,11 @@ BODY_EXAMPLES = {"/v1/look": '{"instruction": "What is the brand of the pen?"}',
                  "/v1/move": '{"pan_deg": 10, "tilt_deg": 0, "zoom_units": 0, "clamp": true}',
                  "/v1/home": '{"axes": ["pan", "tilt"]}, or no body at all',
                  "/v1/stop": "{}, or no body at all",
+                 "/v1/continuous": '{"pan": 0.5, "tilt": 0, "zoom": 0, "timeout_s": 1}',
+                 "/v1/presets": '{"name": "door"}',
                  "/v1/label": '{"look_id": "…", "box": null, "verdict": "confirmed"}'}
 FAULTS = ("alarm", "disconnect")
 _DRAIN_LIMIT_BYTES = 4 * 1024 * 1024  # read and drop an oversized body up to this, so the client sees 413
-
-
-class ApiError(ServiceError):
-    """A request the API refuses before it reaches the service (4xx)."""
-
-
-def _fields(body: dict[str, Any], allowed: set[str], where: str) -> None:
-    unknown = sorted(set(body) - allowed)
-    if unknown:
-        raise ApiError(f"{where}: unknown field(s) {unknown}", code="bad_request", http_status=400,
-                       fix=f"allowed fields: {sorted(allowed)}")
-
-
-def _choice(body: dict[str, Any], key: str, allowed: tuple[str, ...], default: str) -> str:
-    value = body.get(key, default)
-    if value not in allowed:
-        raise ApiError(f"{key} = {value!r} is not allowed", code="bad_request", http_status=400,
-                       fix=f"use one of {list(allowed)}")
-    return value
-
-
-def _bool(body: dict[str, Any], key: str, default: bool) -> bool:
-    value = body.get(key, default)
-    if not isinstance(value, bool):
-        raise ApiError(f"{key} = {value!r} must be true or false", code="bad_request", http_status=400,
-                       fix=f'send "{key}": true or "{key}": false')
-    return value
-
-
-def _number(body: dict[str, Any], key: str) -> float | None:
-    value = body.get(key)
-    if value is None:
-        return None
-    # json.loads reads NaN and Infinity; with clamp=true an infinite target would run to a limit.
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ApiError(f"{key} = {value!r} must be a finite number", code="bad_request", http_status=400,
-                       fix=f'send a JSON number, e.g. "{key}": 1.5')
-    return float(value)
-
-
-def _deadline(body: dict[str, Any]) -> float | None:
-    deadline = _number(body, "deadline_s")
-    if deadline is not None and deadline <= 0:
-        raise ApiError(f"deadline_s = {deadline} must be above 0", code="bad_request", http_status=400,
-                       fix="send a positive number of seconds, or leave deadline_s out")
-    return deadline
 
 
 class Api:
@@ -173,6 +134,12 @@ class Api:
             return _json(200, svc.stop_motion())
         if route == ("POST", "/v1/label"):
             return _json(200, self.label(body))
+        if route == ("POST", "/v1/continuous"):
+            return _json(200, svc.call("continuous", parse_continuous(body), _deadline(body)))
+        if route == ("GET", "/v1/presets"):
+            return _json(200, svc.presets())
+        if route == ("POST", "/v1/presets") or path.startswith("/v1/presets/"):
+            return _json(200, preset_request(svc, method, path, body, _deadline(body)))
         if route == ("POST", "/v1/debug/fault") and self.config.debug_faults:
             _fields(body, {"fault"}, "fault")
             return _json(200, svc.arm_fault(_choice(body, "fault", FAULTS, "alarm")))
@@ -229,6 +196,7 @@ class Api:
 
 ROUTES = [("GET", "/healthz"), ("GET", "/metrics"), ("GET", "/v1/status"), ("GET", "/v1/frame.jpg"),
           ("POST", "/v1/look"), ("POST", "/v1/move"), ("POST", "/v1/home"), ("POST", "/v1/stop"),
+          ("POST", "/v1/continuous"), ("GET", "/v1/presets"), ("POST", "/v1/presets"),
           ("POST", "/v1/label"), ("POST", "/v1/debug/fault")]
 
 
@@ -384,6 +352,8 @@ class _Handler(BaseHTTPRequestHandler):
 
 
 def _path_label(path: str) -> str:
+    if path.startswith("/v1/presets/"):
+        return "/v1/presets/NAME"
     return path if any(path == p for _, p in ROUTES) else "other"
 
 

@@ -26,7 +26,7 @@ DEFAULT_CONFIG_PATH = Path("/etc/eyevla/edge.toml")
 START_POSES = ("home", "wide", "current")
 HOME_ON_START = ("auto", "always", "never")
 ACTION_SOURCES = ("model", "geometry", "check")
-BRIDGES = ("grbl", "modbus")
+BRIDGES = ("grbl", "modbus", "onvif")
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
 
@@ -104,6 +104,8 @@ class EdgeConfig:
 
     port: str | None = None                  # mount URL: /dev/ttyUSB0, /dev/serial/by-id/..., sim://
     bridge: str = "grbl"                     # one of BRIDGES
+    # bridge "onvif": a file whose first line is the camera's password (else $EYEVLA_ONVIF_PASSWORD)
+    password_file: str | None = None
     camera: str = "0"                        # camera spec for edge.camera.open.open_camera
     bundle: str | None = None                # bundle directory
     calibration: str | None = None           # calibration JSON (soft limits + camera model)
@@ -166,6 +168,9 @@ class EdgeConfig:
         if self.allow_remote and not listen.is_loopback and not self.token:
             raise ConfigError(f"{source}: listen = {self.listen!r} with allow_remote needs a token")
         self._check_live(source, listen)
+        if self.camera.startswith("onvif") and self.bridge != "onvif":
+            raise ConfigError(f"{source}: camera = {self.camera!r} is the ONVIF mount's own picture; it needs "
+                              f"bridge = 'onvif' (got {self.bridge!r})")
         if self.debug_faults and not (self.port or "").startswith("sim://"):
             raise ConfigError(f"{source}: debug_faults = true is only allowed with port = 'sim://...' "
                               f"(got port = {self.port!r})")

@@ -9,6 +9,7 @@ from collections.abc import Callable
 import numpy as np
 
 from firmware_bridge import (
+    AuthenticationFailed,
     ConnectionLost,
     FirmwareAlarm,
     LimitError,
@@ -75,6 +76,11 @@ class BadRequest(ServiceError):
     code = "bad_request"
 
 
+class NotFound(ServiceError):
+    http_status = 404
+    code = "not_found"
+
+
 class ShuttingDown(ServiceError):
     http_status = 503
     code = "shutting_down"
@@ -91,6 +97,9 @@ def service_error_from(exc: MountError) -> ServiceError:
                            fix='stay inside the limits of GET /v1/status, or send "clamp": true')
     elif isinstance(exc, MountConfigError):
         err = ServiceError(str(exc), code="limits", http_status=422, fix="stay inside GET /v1/status limits")
+    elif isinstance(exc, AuthenticationFailed):
+        err = MountUnavailable(f"the mount refused our credentials: {exc}",
+                               fix="fix the password file, then POST /v1/home to reconnect")
     elif isinstance(exc, ConnectionLost):
         err = MountUnavailable(f"lost the link to the mount: {exc}",
                                fix="check the cable, then POST /v1/home to reconnect and home")

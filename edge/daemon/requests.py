@@ -9,13 +9,14 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from edge.daemon.errors import Aborted, BadRequest, DeadlineExceeded, NeedsHoming, ServiceError
+from edge.daemon.errors import Aborted, BadRequest, DeadlineExceeded, NeedsHoming, NotFound, ServiceError
 from edge.daemon.frames import decision_to_dict
 from edge.daemon.job import Job
 from edge.daemon.logs import log_event, ms_since, pose_text
 from edge.daemon.looks import box_meets_criterion, look_sequence
 from edge.daemon.record import LookToRecord
 from firmware_bridge import Mount, MountTimeout, Pose
+from firmware_bridge.presets import save_preset, store_of
 
 
 class RequestHandlers:
@@ -49,6 +50,43 @@ class RequestHandlers:
         if self._stopped():
             raise Aborted(f"request {job.id} was stopped during its move", fix="send the request again")
         return result, pose
+
+    def _continuous(self, job: Job) -> dict[str, Any]:
+        """Start (or renew) a continuous move; answers at once, the mount's dead-man ends it."""
+        mount = self._require_mount()
+        p = job.params
+        result = mount.continuous(p["pan"], p["tilt"], p["zoom"], timeout_s=p["timeout_s"])
+        job.moved = any(p[a] for a in ("pan", "tilt", "zoom"))
+        return {"heading_for": result.target.to_dict(), "timeout_s": p["timeout_s"],
+                "active": mount.continuous_active}
+
+    def _preset_save(self, job: Job) -> dict[str, Any]:
+        mount = self._require_mount()
+        pose = save_preset(mount, job.params["name"])
+        log_event("preset_saved", name=job.params["name"], pose=pose_text(pose))
+        return {"name": job.params["name"], "pose": pose.to_dict()}
+
+    def _preset_goto(self, job: Job) -> dict[str, Any]:
+        t0 = time.monotonic()
+        mount = self._require_mount()
+        pose = store_of(mount).all().get(job.params["name"])
+        if pose is None:
+            raise NotFound(f"no preset {job.params['name']!r}", fix="GET /v1/presets lists them")
+        result, final = self._execute_move(job, mount, False, *pose.as_tuple(), clamp=True)
+        return {"name": job.params["name"], "target": result.target.to_dict(), "clamped": list(result.clamped),
+                "pose": final.to_dict(), "timings_ms": {"total": ms_since(t0)}}
+
+    def presets(self) -> dict[str, Any]:
+        """GET /v1/presets (any thread: it only reads the presets file)."""
+        mount = self._require_mount()
+        return {"presets": {name: pose.to_dict() for name, pose in sorted(store_of(mount).all().items())}}
+
+    def delete_preset(self, name: str) -> dict[str, Any]:
+        mount = self._require_mount()
+        if not store_of(mount).delete(name):
+            raise NotFound(f"no preset {name!r}", fix="GET /v1/presets lists them")
+        log_event("preset_deleted", name=name)
+        return {"deleted": name}
 
     def _settle(self) -> None:
         if self.config.settle_ms > 0:

@@ -275,6 +275,7 @@ class Service(RequestHandlers):
         mount = self._mount
         if mount is not None:
             try:
+                mount.cancel_continuous()
                 mount.stop()
             except MountError as exc:
                 raise service_error_from(exc) from exc
@@ -376,7 +377,9 @@ class Service(RequestHandlers):
             if job.remaining_s() <= 0:
                 raise DeadlineExceeded(f"request {job.id} waited {t0 - job.enqueued:.1f} s in the queue, "
                                        f"past its deadline", fix="retry, or send fewer requests at once")
-            handler = {"look": self._looks, "home": self._home, "move": self._move}[job.kind]
+            handler = {"look": self._looks, "home": self._home, "move": self._move,
+                       "continuous": self._continuous, "preset_save": self._preset_save,
+                       "preset_goto": self._preset_goto}[job.kind]
             result = handler(job)
             self._finish(job, result=result)
         except ServiceError as exc:
