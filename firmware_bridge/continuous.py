@@ -28,11 +28,18 @@ def check_velocities(pan: float, tilt: float, zoom: float, timeout_s: float) -> 
     velocities = {"pan": pan, "tilt": tilt, "zoom": zoom}
     for axis, v in velocities.items():
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or abs(v) > 1:
-            raise MountConfigError(f"{axis} velocity {v!r} must be a number in [-1, 1] (a fraction of the "
-                                   f"axis's top speed)")
-    if isinstance(timeout_s, bool) or not isinstance(timeout_s, (int, float)) or not 0 < timeout_s <= MAX_DEADMAN_S:
-        raise MountConfigError(f"continuous timeout_s {timeout_s!r} must be above 0 and at most "
-                               f"{MAX_DEADMAN_S:g} s: renew the move (send it again) to keep it going")
+            raise MountConfigError(
+                f"{axis} velocity {v!r} must be a number in [-1, 1] (a fraction of the axis's top speed)"
+            )
+    if (
+        isinstance(timeout_s, bool)
+        or not isinstance(timeout_s, (int, float))
+        or not 0 < timeout_s <= MAX_DEADMAN_S
+    ):
+        raise MountConfigError(
+            f"continuous timeout_s {timeout_s!r} must be above 0 and at most "
+            f"{MAX_DEADMAN_S:g} s: renew the move (send it again) to keep it going"
+        )
     return {axis: float(v) for axis, v in velocities.items()}
 
 

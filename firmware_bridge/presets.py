@@ -29,8 +29,10 @@ NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 def check_name(name: Any) -> str:
     """A preset name: 1-64 of letters, digits, `_.-`, starting with a letter or digit (it goes in URLs)."""
     if not isinstance(name, str) or not NAME_PATTERN.match(name):
-        raise MountConfigError(f"preset name {name!r} is not allowed: use 1-64 letters, digits, '_', '.' or "
-                               f"'-', starting with a letter or digit (e.g. door-1)")
+        raise MountConfigError(
+            f"preset name {name!r} is not allowed: use 1-64 letters, digits, '_', '.' or "
+            f"'-', starting with a letter or digit (e.g. door-1)"
+        )
     return name
 
 
@@ -78,24 +80,33 @@ class PresetStore:
         except FileNotFoundError:
             return {}
         except (OSError, ValueError) as exc:
-            raise MountConfigError(f"presets file {self.path} cannot be read ({exc}): fix or remove it") from None
-        if not isinstance(data, dict) or data.get("format") != FORMAT or not isinstance(data.get("mounts"), dict):
+            raise MountConfigError(
+                f"presets file {self.path} cannot be read ({exc}): fix or remove it"
+            ) from None
+        if (
+            not isinstance(data, dict)
+            or data.get("format") != FORMAT
+            or not isinstance(data.get("mounts"), dict)
+        ):
             raise MountConfigError(f"presets file {self.path} is not an {FORMAT} file: fix or remove it")
         try:
             for poses in data["mounts"].values():
                 for pose in poses.values():
                     Pose.from_dict(pose)
         except (AttributeError, KeyError, TypeError, ValueError):
-            raise MountConfigError(f"presets file {self.path} holds a pose without pan_deg, tilt_deg and "
-                                   f"zoom_units numbers: fix or remove it") from None
+            raise MountConfigError(
+                f"presets file {self.path} holds a pose without pan_deg, tilt_deg and "
+                f"zoom_units numbers: fix or remove it"
+            ) from None
         return data["mounts"]
 
     def _write(self, mounts: dict[str, Any]) -> None:
         try:
             write_json(self.path, {"format": FORMAT, "version": VERSION, "mounts": mounts})
         except OSError as exc:
-            raise MountConfigError(f"presets file {self.path} cannot be written ({exc}): check the state "
-                                   f"directory's permissions") from None
+            raise MountConfigError(
+                f"presets file {self.path} cannot be written ({exc}): check the state directory's permissions"
+            ) from None
 
 
 def store_of(mount: Mount) -> PresetStore:
@@ -124,5 +135,7 @@ def goto_preset(mount: Mount, name: str, *, wait: bool = True, timeout: float | 
         pose = store.get(check_name(name))
     except KeyError:
         known = ", ".join(sorted(store.all())) or "none saved yet"
-        raise MountConfigError(f"no preset {name!r} for {mount.port} (presets: {known})", port=mount.port) from None
+        raise MountConfigError(
+            f"no preset {name!r} for {mount.port} (presets: {known})", port=mount.port
+        ) from None
     return mount.move_to(*pose.as_tuple(), clamp=True, wait=wait, timeout=timeout)

@@ -51,7 +51,8 @@ LAYERS: dict[str, set[str]] = {
     "firmware_bridge.ports": set(),
     "firmware_bridge.deadlines": {"firmware_bridge.errors"},
     "firmware_bridge.continuous": {"firmware_bridge.errors"},
-    "firmware_bridge.mount": {"firmware_bridge.errors", "firmware_bridge.deadlines", "firmware_bridge.continuous"},
+    "firmware_bridge.mount": {"firmware_bridge.errors", "firmware_bridge.deadlines",
+                              "firmware_bridge.continuous"},
     # presets are built on the Mount interface (above it); their file is written like the Grbl state files
     "firmware_bridge.presets": FW_BASE | {"firmware_bridge.grbl.state_file"},
     "firmware_bridge.onvif": FW_BASE,

@@ -28,8 +28,10 @@ class SnapshotCamera(FrameSource):
         if user or password:
             passwords = urllib.request.HTTPPasswordMgrWithDefaultRealm()
             passwords.add_password(None, url, user, password or "")
-            handlers += [urllib.request.HTTPDigestAuthHandler(passwords),
-                         urllib.request.HTTPBasicAuthHandler(passwords)]
+            handlers += [
+                urllib.request.HTTPDigestAuthHandler(passwords),
+                urllib.request.HTTPBasicAuthHandler(passwords),
+            ]
         self._opener = urllib.request.build_opener(*handlers)
         self._seq = 0
         self.read_latest()  # fail at open, not at the first look
@@ -40,13 +42,19 @@ class SnapshotCamera(FrameSource):
             with self._opener.open(self.url, timeout=min(self.timeout_s, timeout_s)) as reply:
                 body = reply.read()
         except urllib.error.HTTPError as exc:
-            raise CameraError(f"{self.name} answered HTTP {exc.code}: check the camera's user and password "
-                              f"and that snapshots are enabled") from None
+            raise CameraError(
+                f"{self.name} answered HTTP {exc.code}: check the camera's user and password "
+                f"and that snapshots are enabled"
+            ) from None
         except (OSError, urllib.error.URLError) as exc:
-            raise CameraError(f"{self.name} could not be fetched ({exc}): check the camera is reachable") from None
+            raise CameraError(
+                f"{self.name} could not be fetched ({exc}): check the camera is reachable"
+            ) from None
         image = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_COLOR)
         if image is None:
-            raise CameraError(f"{self.name} sent {len(body)} bytes that are not an image (a JPEG was expected)")
+            raise CameraError(
+                f"{self.name} sent {len(body)} bytes that are not an image (a JPEG was expected)"
+            )
         self._seq += 1
         return Frame(image, started, self._seq)
 
@@ -79,8 +87,10 @@ def open_onvif_camera(link: object, password: str | None, prefer_stream: bool = 
             try:
                 return OpenCVCamera(uri)
             except CameraError as exc:
-                errors.append(f"stream {parts.scheme}://{parts.hostname}:{parts.port}{parts.path}: "
-                              f"{str(exc).replace(password or chr(0), '***') if password else exc}")
+                errors.append(
+                    f"stream {parts.scheme}://{parts.hostname}:{parts.port}{parts.path}: "
+                    f"{str(exc).replace(password or chr(0), '***') if password else exc}"
+                )
     try:
         snapshot = link.snapshot_uri()  # type: ignore[attr-defined]
     except Exception as exc:

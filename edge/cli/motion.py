@@ -21,14 +21,23 @@ def _api_options(func: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--json", "as_json", is_flag=True, help="Print the daemon's JSON answer."),
         click.option("--config", "config_path", type=click.Path(dir_okay=False), help="TOML config to read."),
         click.option("--token", help="Bearer token  [default: token from the config]"),
-        click.option("--api", help="Daemon address HOST:PORT or unix:PATH  [default: listen from the config]"),
+        click.option(
+            "--api", help="Daemon address HOST:PORT or unix:PATH  [default: listen from the config]"
+        ),
     ):
         func = option(func)
     return func
 
 
-def _call(api: str | None, token: str | None, config_path: str | None, method: str, path: str,
-          body: Any = None, timeout_s: float = 60.0) -> dict[str, Any]:
+def _call(
+    api: str | None,
+    token: str | None,
+    config_path: str | None,
+    method: str,
+    path: str,
+    body: Any = None,
+    timeout_s: float = 60.0,
+) -> dict[str, Any]:
     from edge.daemon.errors import ServiceError
 
     client = _client_from(api, token, config_path, timeout_s)
@@ -50,7 +59,9 @@ def preset() -> None:
 @preset.command("save")
 @click.argument("name")
 @_api_options
-def preset_save(name: str, api: str | None, token: str | None, config_path: str | None, as_json: bool) -> None:
+def preset_save(
+    name: str, api: str | None, token: str | None, config_path: str | None, as_json: bool
+) -> None:
     """Save the mount's current pose as NAME (replacing one of that name)."""
     got = _call(api, token, config_path, "POST", "/v1/presets", {"name": name})
     _echo(got, as_json, f"saved {name}: {_pose(got['pose'])}")
@@ -68,7 +79,9 @@ def preset_list(api: str | None, token: str | None, config_path: str | None, as_
 @preset.command("goto")
 @click.argument("name")
 @_api_options
-def preset_goto(name: str, api: str | None, token: str | None, config_path: str | None, as_json: bool) -> None:
+def preset_goto(
+    name: str, api: str | None, token: str | None, config_path: str | None, as_json: bool
+) -> None:
     """Move to preset NAME (clamped to the soft limits of now; says so)."""
     got = _call(api, token, config_path, "POST", f"/v1/presets/{name}/goto")
     note = f"  ({'; '.join(got['clamped'])})" if got.get("clamped") else ""
@@ -78,7 +91,9 @@ def preset_goto(name: str, api: str | None, token: str | None, config_path: str 
 @preset.command("delete")
 @click.argument("name")
 @_api_options
-def preset_delete(name: str, api: str | None, token: str | None, config_path: str | None, as_json: bool) -> None:
+def preset_delete(
+    name: str, api: str | None, token: str | None, config_path: str | None, as_json: bool
+) -> None:
     """Forget preset NAME."""
     got = _call(api, token, config_path, "DELETE", f"/v1/presets/{name}")
     _echo(got, as_json, f"deleted {name}")
@@ -86,13 +101,31 @@ def preset_delete(name: str, api: str | None, token: str | None, config_path: st
 
 @click.command("continuous")
 @click.option("--pan", type=click.FloatRange(-1, 1), default=0.0, help="Pan velocity, fraction of top speed.")
-@click.option("--tilt", type=click.FloatRange(-1, 1), default=0.0, help="Tilt velocity, fraction of top speed.")
-@click.option("--zoom", type=click.FloatRange(-1, 1), default=0.0, help="Zoom velocity, fraction of top speed.")
-@click.option("--for-s", "duration_s", type=click.FloatRange(min=0), default=1.0, show_default=True,
-              help="Keep moving this long (renewing the dead-man), then stop.")
+@click.option(
+    "--tilt", type=click.FloatRange(-1, 1), default=0.0, help="Tilt velocity, fraction of top speed."
+)
+@click.option(
+    "--zoom", type=click.FloatRange(-1, 1), default=0.0, help="Zoom velocity, fraction of top speed."
+)
+@click.option(
+    "--for-s",
+    "duration_s",
+    type=click.FloatRange(min=0),
+    default=1.0,
+    show_default=True,
+    help="Keep moving this long (renewing the dead-man), then stop.",
+)
 @_api_options
-def continuous(pan: float, tilt: float, zoom: float, duration_s: float, api: str | None, token: str | None,
-               config_path: str | None, as_json: bool) -> None:
+def continuous(
+    pan: float,
+    tilt: float,
+    zoom: float,
+    duration_s: float,
+    api: str | None,
+    token: str | None,
+    config_path: str | None,
+    as_json: bool,
+) -> None:
     """Move at a velocity for --for-s seconds (never past the soft limits), then stop."""
     body = {"pan": pan, "tilt": tilt, "zoom": zoom, "timeout_s": 1.0}
     end = time.monotonic() + duration_s
@@ -104,8 +137,11 @@ def continuous(pan: float, tilt: float, zoom: float, duration_s: float, api: str
                 got = _call(api, token, config_path, "POST", "/v1/continuous", body)
     finally:
         stopped = _call(api, token, config_path, "POST", "/v1/stop")
-    _echo({**got, "stop": stopped}, as_json, f"moved for {duration_s:g} s towards {_pose(got['heading_for'])}; "
-                                            f"stopped")
+    _echo(
+        {**got, "stop": stopped},
+        as_json,
+        f"moved for {duration_s:g} s towards {_pose(got['heading_for'])}; stopped",
+    )
 
 
 @click.command("stop")

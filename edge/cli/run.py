@@ -205,7 +205,8 @@ def _onvif_camera(service: Any, config: Any) -> Any:
     link = getattr(service.mount, "link", None)
     if link is None:
         raise ValueError("--camera onvif needs --bridge onvif (the camera's picture comes from its mount)")
-    return open_onvif_camera(link, read_password(config.password_file), prefer_stream=config.camera == "onvif")
+    password = read_password(config.password_file)
+    return open_onvif_camera(link, password, prefer_stream=config.camera == "onvif")
 
 
 def _close_all(service_box: list[Any], camera: Any, recorder: Any, live: Any) -> None:
@@ -272,8 +273,8 @@ class _Numbers(click.ParamType):
 @click.option("--password-file", type=click.Path(dir_okay=False),
               help="--bridge onvif: file whose first line is the camera's password  [default: "
                    "$EYEVLA_ONVIF_PASSWORD, else none]")
-@click.option("--camera", help="Camera: index, device, file, URL, GStreamer pipeline, sim:..., onvif (the ONVIF "
-                               "mount's stream, else its snapshots), onvif:snapshot  [default: 0]")
+@click.option("--camera", help="Camera: index, device, file, URL, GStreamer pipeline, sim:..., onvif (the "
+                               "ONVIF mount's stream, else its snapshots), onvif:snapshot  [default: 0]")
 @click.option("--bundle", type=click.Path(file_okay=False),
               help="Model bundle directory, or 'reference' (the shipped model, trained on generated scenes).")
 @click.option("--calibration", type=click.Path(dir_okay=False), help="Calibration JSON (limits, camera).")

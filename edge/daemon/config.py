@@ -169,8 +169,8 @@ class EdgeConfig:
             raise ConfigError(f"{source}: listen = {self.listen!r} with allow_remote needs a token")
         self._check_live(source, listen)
         if self.camera.startswith("onvif") and self.bridge != "onvif":
-            raise ConfigError(f"{source}: camera = {self.camera!r} is the ONVIF mount's own picture; it needs "
-                              f"bridge = 'onvif' (got {self.bridge!r})")
+            raise ConfigError(f"{source}: camera = {self.camera!r} is the ONVIF mount's own picture; it "
+                              f"needs bridge = 'onvif' (got {self.bridge!r})")
         if self.debug_faults and not (self.port or "").startswith("sim://"):
             raise ConfigError(f"{source}: debug_faults = true is only allowed with port = 'sim://...' "
                               f"(got port = {self.port!r})")

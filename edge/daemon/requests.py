@@ -73,8 +73,9 @@ class RequestHandlers:
         if pose is None:
             raise NotFound(f"no preset {job.params['name']!r}", fix="GET /v1/presets lists them")
         result, final = self._execute_move(job, mount, False, *pose.as_tuple(), clamp=True)
-        return {"name": job.params["name"], "target": result.target.to_dict(), "clamped": list(result.clamped),
-                "pose": final.to_dict(), "timings_ms": {"total": ms_since(t0)}}
+        return {"name": job.params["name"], "target": result.target.to_dict(),
+                "clamped": list(result.clamped), "pose": final.to_dict(),
+                "timings_ms": {"total": ms_since(t0)}}
 
     def presets(self) -> dict[str, Any]:
         """GET /v1/presets (any thread: it only reads the presets file)."""

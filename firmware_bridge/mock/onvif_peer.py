@@ -37,15 +37,28 @@ def scene_bgr(width: int, height: int, seed: int = 1) -> np.ndarray:
 class VirtualOnvifCamera:
     """ipycam's ONVIFService and PTZController behind ipycam's HTTP handler, on 127.0.0.1:`port`."""
 
-    def __init__(self, user: str = "admin", password: str | None = None, port: int = 0,
-                 width: int = 320, height: int = 240, workdir: str | None = None) -> None:
+    def __init__(
+        self,
+        user: str = "admin",
+        password: str | None = None,
+        port: int = 0,
+        width: int = 320,
+        height: int = 240,
+        workdir: str | None = None,
+    ) -> None:
         from ipycam.config import CameraConfig
         from ipycam.http import IPCameraHTTPHandler
         from ipycam.onvif import ONVIFService
         from ipycam.ptz import PTZController
 
-        self.config = CameraConfig(local_ip="127.0.0.1", onvif_port=port, main_width=width, main_height=height,
-                                   sub_width=width, sub_height=height)
+        self.config = CameraConfig(
+            local_ip="127.0.0.1",
+            onvif_port=port,
+            main_width=width,
+            main_height=height,
+            sub_width=width,
+            sub_height=height,
+        )
         if password:
             self.config.set_credentials(user, password)
         if workdir is not None:  # ipycam keeps its presets in ./ptz_presets.json

@@ -53,10 +53,12 @@ def parse_onvif_url(url: str) -> OnvifAddress:
     if parts.password is not None:
         raise MountConfigError(
             f"onvif://{parts.username}:***@{parts.hostname}: a password in the URL would show in logs and "
-            f"`ps`: put it in a file given with --password-file (chmod 600), or in ${PASSWORD_ENV}")
+            f"`ps`: put it in a file given with --password-file (chmod 600), or in ${PASSWORD_ENV}"
+        )
     if not parts.hostname:
-        raise MountConfigError(f"{url!r} names no host: use onvif://[USER@]HOST[:PORT], e.g. "
-                               f"onvif://admin@192.0.2.10")
+        raise MountConfigError(
+            f"{url!r} names no host: use onvif://[USER@]HOST[:PORT], e.g. onvif://admin@192.0.2.10"
+        )
     try:
         port = parts.port or DEFAULT_HTTP_PORT
     except ValueError:
@@ -77,8 +79,9 @@ def parse_onvif_url(url: str) -> OnvifAddress:
     return OnvifAddress(parts.hostname, port, unquote(parts.username or ""), profile, timeout_s)
 
 
-def read_password(password_file: str | os.PathLike[str] | None = None,
-                  env: Mapping[str, str] | None = None) -> str | None:
+def read_password(
+    password_file: str | os.PathLike[str] | None = None, env: Mapping[str, str] | None = None
+) -> str | None:
     """The camera's password: the first line of `password_file`, else $EYEVLA_ONVIF_PASSWORD, else None
     (a camera without authentication). A named file that cannot be read is an error, never a silent
     fall-back to no password."""
@@ -87,8 +90,10 @@ def read_password(password_file: str | os.PathLike[str] | None = None,
         try:
             text = path.read_text(encoding="utf-8")
         except OSError as exc:
-            raise MountConfigError(f"--password-file {path}: {exc.strerror or exc}: give a readable file "
-                                   f"holding the camera's password on its first line") from None
+            raise MountConfigError(
+                f"--password-file {path}: {exc.strerror or exc}: give a readable file "
+                f"holding the camera's password on its first line"
+            ) from None
         lines = text.splitlines()
         if not lines or not lines[0]:
             raise MountConfigError(f"--password-file {path} is empty: write the password on its first line")

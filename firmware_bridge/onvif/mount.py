@@ -29,8 +29,13 @@ NO_HOMING = "no homing: a PTZ camera references itself; 'homed' means it reports
 class OnvifMount(Mount):
     """One media profile of one ONVIF camera. Open with `open_mount("onvif://…", bridge="onvif")`."""
 
-    def __init__(self, link: OnvifLink, limits: SoftLimits | None = None,
-                 units: Mapping[str, Any] | None = None, state_dir: Any = None) -> None:
+    def __init__(
+        self,
+        link: OnvifLink,
+        limits: SoftLimits | None = None,
+        units: Mapping[str, Any] | None = None,
+        state_dir: Any = None,
+    ) -> None:
         self.state_dir = state_dir
         super().__init__(link.address.url, limits)
         self.link = link
@@ -55,14 +60,20 @@ class OnvifMount(Mount):
 
     def _refresh_homed(self, status: PtzStatus) -> None:
         known = status.pan is not None and status.tilt is not None
-        self._homed = {"pan": known, "tilt": known, "zoom": known and (status.zoom is not None or
-                                                                          self.spaces.zoom is None)}
+        self._homed = {
+            "pan": known,
+            "tilt": known,
+            "zoom": known and (status.zoom is not None or self.spaces.zoom is None),
+        }
 
     def _pose_of(self, status: PtzStatus) -> Pose:
         if status.pan is None or status.tilt is None:
             self._refresh_homed(status)
-            raise MountError(f"{self.port} reports no position (GetStatus has none): the mount cannot move "
-                             f"from a pose nobody knows; check the camera's PTZ settings", port=self.port)
+            raise MountError(
+                f"{self.port} reports no position (GetStatus has none): the mount cannot move "
+                f"from a pose nobody knows; check the camera's PTZ settings",
+                port=self.port,
+            )
         return self.units.to_pose(status.pan, status.tilt, status.zoom)
 
     def position(self) -> Pose:
@@ -72,16 +83,29 @@ class OnvifMount(Mount):
         try:
             got = self._status()
         except ConnectionLost as exc:
-            return MountStatus(MountState.DISCONNECTED, None, dict.fromkeys(AXES, False), port=self.port,
-                               detail=str(exc), time_s=time.monotonic())
+            return MountStatus(
+                MountState.DISCONNECTED,
+                None,
+                dict.fromkeys(AXES, False),
+                port=self.port,
+                detail=str(exc),
+                time_s=time.monotonic(),
+            )
         except MountError as exc:
-            return MountStatus(MountState.UNKNOWN, None, self.homed, port=self.port, detail=str(exc),
-                               time_s=time.monotonic())
+            return MountStatus(
+                MountState.UNKNOWN, None, self.homed, port=self.port, detail=str(exc), time_s=time.monotonic()
+            )
         self._refresh_homed(got)
-        pose = None if got.pan is None or got.tilt is None else self.units.to_pose(got.pan, got.tilt, got.zoom)
+        pose = (
+            None if got.pan is None or got.tilt is None else self.units.to_pose(got.pan, got.tilt, got.zoom)
+        )
         state = MountState.RUN if got.moving else MountState.IDLE
-        parts = [f"ONVIF profile {self.link.profile_token}", NO_HOMING,
-                 f"spaces from {self.spaces.source}", f"units: {self.units.source}"]
+        parts = [
+            f"ONVIF profile {self.link.profile_token}",
+            NO_HOMING,
+            f"spaces from {self.spaces.source}",
+            f"units: {self.units.source}",
+        ]
         if got.moving is None:
             parts.append("the camera reports no valid move status (idle = position holding still)")
         if UNREADABLE.count:
@@ -90,8 +114,16 @@ class OnvifMount(Mount):
             parts.append(f"{self.link.repair.repaired} undeclared ONVIF prefixes repaired in its answers")
         if got.error:
             parts.append(f"camera error: {got.error}")
-        return MountStatus(state, pose, self.homed, alarm=None, firmware="ONVIF PTZ", port=self.port,
-                           detail="; ".join(parts), time_s=time.monotonic())
+        return MountStatus(
+            state,
+            pose,
+            self.homed,
+            alarm=None,
+            firmware="ONVIF PTZ",
+            port=self.port,
+            detail="; ".join(parts),
+            time_s=time.monotonic(),
+        )
 
     # ---- what Mount asks of a backend ---------------------------------------------------------------
     def _home_axes(self, axes: list[str], timeout: float) -> None:
@@ -99,8 +131,11 @@ class OnvifMount(Mount):
         self._refresh_homed(status)
         missing = [a for a in axes if not self._homed[a]]
         if missing:
-            raise HomingError(f"{self.port} reports no position for {', '.join(missing)}; an ONVIF camera "
-                              f"cannot be homed from here ({NO_HOMING})", port=self.port)
+            raise HomingError(
+                f"{self.port} reports no position for {', '.join(missing)}; an ONVIF camera "
+                f"cannot be homed from here ({NO_HOMING})",
+                port=self.port,
+            )
 
     def _camera_target(self, target: Pose) -> tuple[float, float, float]:
         x, y, z = self.units.to_camera(target)
@@ -109,7 +144,9 @@ class OnvifMount(Mount):
             checks.append(("zoom", z, self.spaces.zoom))
         for axis, value, space in checks:
             if not space.contains(value):  # only a units map that disagrees with the space gets here
-                raise LimitError(axis, target.value(axis), self.device_space.axis(axis).as_tuple(), port=self.port)
+                raise LimitError(
+                    axis, target.value(axis), self.device_space.axis(axis).as_tuple(), port=self.port
+                )
         return x, y, z
 
     def _move_to_checked(self, target: Pose, moving: list[str]) -> None:
@@ -141,7 +178,9 @@ class OnvifMount(Mount):
             last = pose
             if time.monotonic() >= end:
                 self.stop()
-                raise MountTimeout(f"{self.port} still moving after {timeout:g} s; stopped it", port=self.port)
+                raise MountTimeout(
+                    f"{self.port} still moving after {timeout:g} s; stopped it", port=self.port
+                )
             time.sleep(POLL_S)
 
     def stop(self) -> None:

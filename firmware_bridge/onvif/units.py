@@ -18,7 +18,14 @@ from firmware_bridge.errors import MountConfigError
 from firmware_bridge.mount import DEFAULT_AXIS_LIMITS, AxisLimits, Pose, SoftLimits
 from firmware_bridge.onvif.link import Range, Spaces
 
-KEYS = ("pan_deg_per_unit", "pan_centre", "tilt_deg_per_unit", "tilt_centre", "zoom_units_per_unit", "zoom_min")
+KEYS = (
+    "pan_deg_per_unit",
+    "pan_centre",
+    "tilt_deg_per_unit",
+    "tilt_centre",
+    "zoom_units_per_unit",
+    "zoom_min",
+)
 
 
 @dataclass(frozen=True)
@@ -36,12 +43,19 @@ class OnvifUnits:
     @classmethod
     def default(cls, spaces: Spaces) -> OnvifUnits:
         def per_unit(space: Range, half_span: float) -> float:
-            return 1.0 if "degrees" in spaces.pan_tilt_uri.lower() else half_span / ((space.max - space.min) / 2)
+            return (
+                1.0 if "degrees" in spaces.pan_tilt_uri.lower() else half_span / ((space.max - space.min) / 2)
+            )
 
         zoom = spaces.zoom or Range(0.0, 1.0)
-        return cls(per_unit(spaces.pan, DEFAULT_AXIS_LIMITS["pan"].max), (spaces.pan.min + spaces.pan.max) / 2,
-                   per_unit(spaces.tilt, DEFAULT_AXIS_LIMITS["tilt"].max), (spaces.tilt.min + spaces.tilt.max) / 2,
-                   DEFAULT_AXIS_LIMITS["zoom"].max / (zoom.max - zoom.min), zoom.min)
+        return cls(
+            per_unit(spaces.pan, DEFAULT_AXIS_LIMITS["pan"].max),
+            (spaces.pan.min + spaces.pan.max) / 2,
+            per_unit(spaces.tilt, DEFAULT_AXIS_LIMITS["tilt"].max),
+            (spaces.tilt.min + spaces.tilt.max) / 2,
+            DEFAULT_AXIS_LIMITS["zoom"].max / (zoom.max - zoom.min),
+            zoom.min,
+        )
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], source: str = "calibration") -> OnvifUnits:
@@ -67,22 +81,30 @@ class OnvifUnits:
     # ---- conversions ---------------------------------------------------------------------------
     def to_camera(self, pose: Pose) -> tuple[float, float, float]:
         """(x, y, zoom) in the camera's absolute spaces for a pose in mount units."""
-        return (self.pan_centre + pose.pan_deg / self.pan_deg_per_unit,
-                self.tilt_centre + pose.tilt_deg / self.tilt_deg_per_unit,
-                self.zoom_min + pose.zoom_units / self.zoom_units_per_unit)
+        return (
+            self.pan_centre + pose.pan_deg / self.pan_deg_per_unit,
+            self.tilt_centre + pose.tilt_deg / self.tilt_deg_per_unit,
+            self.zoom_min + pose.zoom_units / self.zoom_units_per_unit,
+        )
 
     def to_pose(self, x: float, y: float, zoom: float | None) -> Pose:
         """The pose in mount units of a camera position (zoom None: a camera without zoom, 0 units)."""
-        return Pose((x - self.pan_centre) * self.pan_deg_per_unit, (y - self.tilt_centre) * self.tilt_deg_per_unit,
-                    0.0 if zoom is None else (zoom - self.zoom_min) * self.zoom_units_per_unit)
+        return Pose(
+            (x - self.pan_centre) * self.pan_deg_per_unit,
+            (y - self.tilt_centre) * self.tilt_deg_per_unit,
+            0.0 if zoom is None else (zoom - self.zoom_min) * self.zoom_units_per_unit,
+        )
 
     def device_limits(self, spaces: Spaces) -> SoftLimits:
         """The camera's whole space in mount units: no soft limit may reach past it."""
         lo = self.to_pose(spaces.pan.min, spaces.tilt.min, spaces.zoom.min if spaces.zoom else None)
         hi = self.to_pose(spaces.pan.max, spaces.tilt.max, spaces.zoom.max if spaces.zoom else None)
         zoom = AxisLimits(*sorted((lo.zoom_units, hi.zoom_units))) if spaces.zoom else AxisLimits(0.0, 1e-6)
-        return SoftLimits(AxisLimits(*sorted((lo.pan_deg, hi.pan_deg))),
-                          AxisLimits(*sorted((lo.tilt_deg, hi.tilt_deg))), zoom)
+        return SoftLimits(
+            AxisLimits(*sorted((lo.pan_deg, hi.pan_deg))),
+            AxisLimits(*sorted((lo.tilt_deg, hi.tilt_deg))),
+            zoom,
+        )
 
 
 def inside(limits: SoftLimits, device: SoftLimits) -> tuple[SoftLimits, tuple[str, ...]]:
@@ -94,7 +116,9 @@ def inside(limits: SoftLimits, device: SoftLimits) -> tuple[SoftLimits, tuple[st
         if lo >= hi:  # the soft limits miss the camera's space altogether: the camera's space wins
             lo, hi = can.min, can.max
         if (lo, hi) != (want.min, want.max):
-            notes.append(f"{axis} soft limits [{want.min:g}, {want.max:g}] narrowed to the camera's space "
-                         f"[{lo:g}, {hi:g}]")
+            notes.append(
+                f"{axis} soft limits [{want.min:g}, {want.max:g}] narrowed to the camera's space "
+                f"[{lo:g}, {hi:g}]"
+            )
         axes[axis] = AxisLimits(lo, hi)
     return SoftLimits(**axes), tuple(notes)

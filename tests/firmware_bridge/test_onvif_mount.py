@@ -51,8 +51,9 @@ def test_absolute_and_relative_moves_reach_the_camera_through_the_default_linear
     assert mount.position().pan_deg == pytest.approx(68.0)
 
 
-def test_soft_limits_are_narrowed_to_the_cameras_space_and_a_target_outside_is_refused(peer, tmp_path,
-                                                                                      monkeypatch):
+def test_soft_limits_are_narrowed_to_the_cameras_space_and_a_target_outside_is_refused(
+    peer, tmp_path, monkeypatch
+):
     monkeypatch.setenv("EYEVLA_ONVIF_PASSWORD", PASSWORD)
     wide = SoftLimits(pan=AxisLimits(-400, 400))
     with open_mount(peer.url, bridge="onvif", limits=wide, state_dir=tmp_path) as m:
@@ -66,8 +67,14 @@ def test_soft_limits_are_narrowed_to_the_cameras_space_and_a_target_outside_is_r
 
 def test_calibrated_units_replace_the_default_map(peer, tmp_path, monkeypatch):
     monkeypatch.setenv("EYEVLA_ONVIF_PASSWORD", PASSWORD)
-    units = {"pan_deg_per_unit": 60.0, "pan_centre": 0.0, "tilt_deg_per_unit": 30.0, "tilt_centre": 0.0,
-             "zoom_units_per_unit": 100.0, "zoom_min": 0.0}
+    units = {
+        "pan_deg_per_unit": 60.0,
+        "pan_centre": 0.0,
+        "tilt_deg_per_unit": 30.0,
+        "tilt_centre": 0.0,
+        "zoom_units_per_unit": 100.0,
+        "zoom_min": 0.0,
+    }
     with open_mount(peer.url, bridge="onvif", units=units, state_dir=tmp_path) as m:
         assert m.limits.pan.as_tuple() == (-60.0, 60.0)  # the camera's space in calibrated degrees
         m.move_to(30.0, 15.0, 25.0)
@@ -111,7 +118,7 @@ def test_no_password_at_all_is_refused_the_same_way(peer, monkeypatch):
 
 def test_an_unknown_profile_names_the_profiles_there_are(peer, monkeypatch):
     monkeypatch.setenv("EYEVLA_ONVIF_PASSWORD", PASSWORD)
-    with pytest.raises(MountConfigError, match="no media profile 'nope'.*Profile_Main"):
+    with pytest.raises(MountConfigError, match=r"no media profile 'nope'.*Profile_Main"):
         open_mount(peer.url + "?profile=nope", bridge="onvif")
 
 

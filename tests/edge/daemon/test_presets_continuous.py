@@ -17,7 +17,7 @@ from firmware_bridge.grbl.mount import GrblMount
 from firmware_bridge.mock import GrblSimulator
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "firmware_bridge"))
-from onvif_peer_fixture import PASSWORD, running_peer  # noqa: E402
+from onvif_peer_fixture import PASSWORD, running_peer
 
 FAST = dict(status_timeout_s=0.05, reply_timeout_s=1.0, poll_s=0.005)
 SLOW = {110: 1200.0, 111: 1200.0, 120: 100.0, 121: 100.0}  # 20 deg/s: a continuous move lasts
@@ -27,8 +27,19 @@ class Daemon:
     """A Service + ApiServer around `mount_factory`; `restart()` is a new `run` on the same mount."""
 
     def __init__(self, mount_factory, grab=lambda: np.zeros((8, 8, 3), np.uint8), **config):
-        self.config = EdgeConfig(**{**dict(port="test", listen="127.0.0.1:0", settle_ms=0, deadline_s=20,
-                                           move_timeout_s=10, park=False), **config})
+        self.config = EdgeConfig(
+            **{
+                **dict(
+                    port="test",
+                    listen="127.0.0.1:0",
+                    settle_ms=0,
+                    deadline_s=20,
+                    move_timeout_s=10,
+                    park=False,
+                ),
+                **config,
+            }
+        )
         self.factory, self.grab = mount_factory, grab
         self.restart()
 
@@ -105,8 +116,10 @@ def test_stop_ends_a_continuous_move_and_a_move_replaces_one(grbl):
     assert not grbl.svc.mount.continuous_active
 
 
-@pytest.mark.parametrize("body", [{"pan": 2}, {"pan": "fast"}, {"pan": 0.1, "timeout_s": 0},
-                                  {"pan": 0.1, "timeout_s": 60}, {"yaw": 0.1}])
+@pytest.mark.parametrize(
+    "body",
+    [{"pan": 2}, {"pan": "fast"}, {"pan": 0.1, "timeout_s": 0}, {"pan": 0.1, "timeout_s": 60}, {"yaw": 0.1}],
+)
 def test_bad_continuous_requests_are_400(grbl, body):
     status, err = grbl.request("POST", "/v1/continuous", body)
     assert status == 400 and err["fix"]
@@ -128,8 +141,12 @@ def onvif(tmp_path, monkeypatch):
                 camera.append(open_onvif_camera(d.svc.mount.link, PASSWORD, prefer_stream=False))
             return camera[0].read_fresh().image
 
-        d = Daemon(lambda: open_mount(peer.url, bridge="onvif", state_dir=tmp_path), grab=grab,
-                   port=peer.url, bridge="onvif")
+        d = Daemon(
+            lambda: open_mount(peer.url, bridge="onvif", state_dir=tmp_path),
+            grab=grab,
+            port=peer.url,
+            bridge="onvif",
+        )
         d.peer = peer
         try:
             yield d
@@ -138,7 +155,7 @@ def onvif(tmp_path, monkeypatch):
 
 
 def test_the_daemon_drives_the_onvif_camera_and_shows_its_picture(onvif):
-    status, moved = onvif.request("POST", "/v1/move", {"pan_deg": 85.0, "zoom_units": 450.0})
+    status, _moved = onvif.request("POST", "/v1/move", {"pan_deg": 85.0, "zoom_units": 450.0})
     assert status == 200 and onvif.peer.ptz()["pan"] == pytest.approx(0.5)
     state = onvif.request("GET", "/v1/status")[1]["mount"]
     assert "no homing" in state["detail"] and all(state["homed"].values())
