@@ -4,7 +4,7 @@ Linear per axis: `mount = (camera - centre) * per_unit`, with pan and tilt in de
 and zoom in zoom units per camera unit (zoom: `mount = (camera - min) * per_unit`, so the widest zoom
 is 0 zoom units). Until calibrated the default stretches the camera's generic space over the default
 soft limits (pan ±170°, tilt ±45°, zoom 0..900 units); a degree space (its URI says Degrees) is taken
-at 1° per unit. A calibration file's `units` object replaces the default (`OnvifUnits.from_dict`).
+as it is, 1° a unit around 0. A calibration file's `units` object replaces the default (`OnvifUnits.from_dict`).
 """
 
 from __future__ import annotations
@@ -42,20 +42,19 @@ class OnvifUnits:
 
     @classmethod
     def default(cls, spaces: Spaces) -> OnvifUnits:
-        def per_unit(space: Range, half_span: float) -> float:
-            return (
-                1.0 if "degrees" in spaces.pan_tilt_uri.lower() else half_span / ((space.max - space.min) / 2)
-            )
-
+        """The uncalibrated map: a degree space as it is (1 degree a unit, centred on 0); a generic space
+        stretched over the default soft limits, centred on its middle."""
         zoom = spaces.zoom or Range(0.0, 1.0)
-        return cls(
-            per_unit(spaces.pan, DEFAULT_AXIS_LIMITS["pan"].max),
-            (spaces.pan.min + spaces.pan.max) / 2,
-            per_unit(spaces.tilt, DEFAULT_AXIS_LIMITS["tilt"].max),
-            (spaces.tilt.min + spaces.tilt.max) / 2,
-            DEFAULT_AXIS_LIMITS["zoom"].max / (zoom.max - zoom.min),
-            zoom.min,
-        )
+        zoom_map = (DEFAULT_AXIS_LIMITS["zoom"].max / (zoom.max - zoom.min), zoom.min)
+        if "degrees" in spaces.pan_tilt_uri.lower():
+            return cls(1.0, 0.0, 1.0, 0.0, *zoom_map)
+
+        def per_unit(space: Range, axis: str) -> float:
+            return DEFAULT_AXIS_LIMITS[axis].max / ((space.max - space.min) / 2)
+
+        pan, tilt = spaces.pan, spaces.tilt
+        return cls(per_unit(pan, "pan"), (pan.min + pan.max) / 2, per_unit(tilt, "tilt"),
+                   (tilt.min + tilt.max) / 2, *zoom_map)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], source: str = "calibration") -> OnvifUnits:
