@@ -90,10 +90,11 @@ class PtzStatus:
 class OnvifLink:
     """One camera's device, media and PTZ services, for one media profile."""
 
-    def __init__(self, address: OnvifAddress, password: str | None) -> None:
+    def __init__(self, address: OnvifAddress, password: str | None, plugins: tuple[Any, ...] = ()) -> None:
         self.address = address
         self._password = password
         self.repair = UnboundPrefixRepair()
+        self._plugins = [self.repair, *plugins]  # more zeep plugins: the tests capture requests with one
         self._answered = False  # once the camera has answered, silence means a lost link
         self._client: Any = None
         self._media: Any = None
@@ -126,7 +127,7 @@ class OnvifLink:
                 self._password,
                 timeout=max(1, math.ceil(self.address.timeout_s)),
                 cache=CacheMode.MEM,
-                plugins=[self.repair],
+                plugins=self._plugins,
             )
         except Exception as exc:  # the WSDL loading or the first request
             raise self._error("connecting", exc) from None
