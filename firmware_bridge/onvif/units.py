@@ -4,7 +4,8 @@ Linear per axis: `mount = (camera - centre) * per_unit`, with pan and tilt in de
 and zoom in zoom units per camera unit (zoom: `mount = (camera - min) * per_unit`, so the widest zoom
 is 0 zoom units). Until calibrated the default stretches the camera's generic space over the default
 soft limits (pan ±170°, tilt ±45°, zoom 0..900 units); a degree space (its URI says Degrees) is taken
-as it is, 1° a unit around 0. A calibration file's `units` object replaces the default (`OnvifUnits.from_dict`).
+as it is, 1° a unit around 0. A calibration file's `units` object replaces the default
+(`OnvifUnits.from_dict`).
 """
 
 from __future__ import annotations

@@ -9,13 +9,19 @@ import pytest
 
 from firmware_bridge import MountConfigError, Pose
 from firmware_bridge.continuous import DeadMan, check_velocities
+from firmware_bridge.mount import AxisLimits, SoftLimits
 from firmware_bridge.onvif.address import parse_onvif_url, read_password
 from firmware_bridge.onvif.link import Range, Spaces
 from firmware_bridge.onvif.units import OnvifUnits, inside
-from firmware_bridge.mount import AxisLimits, SoftLimits
 
-GENERIC = Spaces(Range(-1, 1), Range(-1, 1), Range(0, 1), "http://www.onvif.org/ver10/tptz/PanTiltSpaces/"
-                 "PositionGenericSpace", "", "GetNode")
+GENERIC = Spaces(
+    Range(-1, 1),
+    Range(-1, 1),
+    Range(0, 1),
+    "http://www.onvif.org/ver10/tptz/PanTiltSpaces/PositionGenericSpace",
+    "",
+    "GetNode",
+)
 
 
 def test_the_url_gives_host_port_user_profile_and_timeout():
@@ -25,14 +31,17 @@ def test_the_url_gives_host_port_user_profile_and_timeout():
     assert a.url == "onvif://admin@192.0.2.10:8000"
 
 
-@pytest.mark.parametrize("url, why", [
-    ("onvif://admin:secret@192.0.2.10", "password in the URL"),
-    ("http://192.0.2.10", "not an onvif:// URL"),
-    ("onvif://", "names no host"),
-    ("onvif://cam:99999", "port must be a number"),
-    ("onvif://cam?speed=3", "unknown option"),
-    ("onvif://cam?timeout_s=0", "timeout_s must be"),
-])
+@pytest.mark.parametrize(
+    "url, why",
+    [
+        ("onvif://admin:secret@192.0.2.10", "password in the URL"),
+        ("http://192.0.2.10", "not an onvif:// URL"),
+        ("onvif://", "names no host"),
+        ("onvif://cam:99999", "port must be a number"),
+        ("onvif://cam?speed=3", "unknown option"),
+        ("onvif://cam?timeout_s=0", "timeout_s must be"),
+    ],
+)
 def test_a_bad_url_says_what_is_wrong_and_never_echoes_a_password(url, why):
     with pytest.raises(MountConfigError, match=why) as info:
         parse_onvif_url(url)
@@ -44,7 +53,7 @@ def test_the_password_comes_from_the_file_first_then_the_environment(tmp_path):
     assert read_password(tmp_path / "pw", env={"EYEVLA_ONVIF_PASSWORD": "env"}) == "from-file"
     assert read_password(None, env={"EYEVLA_ONVIF_PASSWORD": "env"}) == "env"
     assert read_password(None, env={}) is None
-    with pytest.raises(MountConfigError, match="password-file .* (No such file|cannot)"):
+    with pytest.raises(MountConfigError, match=r"password-file .* (No such file|cannot)"):
         read_password(tmp_path / "missing")
     (tmp_path / "empty").write_text("")
     with pytest.raises(MountConfigError, match="is empty"):
@@ -61,20 +70,32 @@ def test_the_default_units_stretch_the_generic_space_over_the_default_limits_and
 
 
 def test_a_degree_space_is_one_degree_a_unit():
-    degrees = Spaces(Range(-180, 180), Range(-90, 20), None,
-                     "http://www.onvif.org/ver10/tptz/PanTiltSpaces/SphericalPositionSpaceDegrees", "", "GetNode")
+    degrees = Spaces(
+        Range(-180, 180),
+        Range(-90, 20),
+        None,
+        "http://www.onvif.org/ver10/tptz/PanTiltSpaces/SphericalPositionSpaceDegrees",
+        "",
+        "GetNode",
+    )
     units = OnvifUnits.default(degrees)
     assert units.pan_deg_per_unit == 1.0 and units.tilt_deg_per_unit == 1.0
     assert units.device_limits(degrees).tilt.as_tuple() == (-90.0, 20.0)  # the camera's own degrees
 
 
 def test_calibrated_units_are_checked_key_by_key():
-    good = {"pan_deg_per_unit": 60, "pan_centre": 0, "tilt_deg_per_unit": 30, "tilt_centre": 0,
-            "zoom_units_per_unit": 100, "zoom_min": 0}
+    good = {
+        "pan_deg_per_unit": 60,
+        "pan_centre": 0,
+        "tilt_deg_per_unit": 30,
+        "tilt_centre": 0,
+        "zoom_units_per_unit": 100,
+        "zoom_min": 0,
+    }
     assert OnvifUnits.from_dict(good).source == "calibration"
-    with pytest.raises(MountConfigError, match="units.tilt_deg_per_unit must not be 0"):
+    with pytest.raises(MountConfigError, match=r"units\.tilt_deg_per_unit must not be 0"):
         OnvifUnits.from_dict({**good, "tilt_deg_per_unit": 0})
-    with pytest.raises(MountConfigError, match="units.zoom_min must be a finite number"):
+    with pytest.raises(MountConfigError, match=r"units\.zoom_min must be a finite number"):
         OnvifUnits.from_dict({**good, "zoom_min": "wide"})
 
 
@@ -92,8 +113,9 @@ def test_the_repair_binds_only_well_known_onvif_prefixes():
     from firmware_bridge.onvif.repair import UnboundPrefixRepair
 
     parser = etree.XMLParser(recover=True)
-    doc = etree.fromstring(b"<Envelope><ptz:GetStatusResponse><foo:Bar/></ptz:GetStatusResponse></Envelope>",
-                           parser)
+    doc = etree.fromstring(
+        b"<Envelope><ptz:GetStatusResponse><foo:Bar/></ptz:GetStatusResponse></Envelope>", parser
+    )
     repair = UnboundPrefixRepair()
     repair.ingress(doc, {}, None)
     tags = [e.tag for e in doc.iter()]
@@ -112,8 +134,9 @@ def test_the_dead_man_fires_once_unless_renewed_and_not_after_a_disarm():
     assert not fired.wait(0.2)
 
 
-@pytest.mark.parametrize("args", [(2, 0, 0, 1), (0, float("nan"), 0, 1), (0, 0, True, 1), (0, 0, 0, 0),
-                                  (0, 0, 0, 11)])
+@pytest.mark.parametrize(
+    "args", [(2, 0, 0, 1), (0, float("nan"), 0, 1), (0, 0, True, 1), (0, 0, 0, 0), (0, 0, 0, 11)]
+)
 def test_bad_velocities_and_timeouts_are_refused(args):
     with pytest.raises(MountConfigError):
         check_velocities(*args)

@@ -26,12 +26,12 @@ WSDL_SCHEMA = "http://www.w3.org/2001/XMLSchema"
 def _embedded_schema(wsdl: Path, out: Path) -> str:
     """Write the XML schema embedded in a WSDL's types, its imports made absolute; its target namespace."""
     tree = etree.parse(str(wsdl))
-    embedded = tree.find(".//{http://schemas.xmlsoap.org/wsdl/}types/{%s}schema" % WSDL_SCHEMA)
+    embedded = tree.find(f".//{{http://schemas.xmlsoap.org/wsdl/}}types/{{{WSDL_SCHEMA}}}schema")
     # the WSDL's root declares prefixes (trt:, tt:) that the schema's type="..." values use
     nsmap = {k: v for k, v in {**tree.getroot().nsmap, **embedded.nsmap}.items() if k}
     schema = etree.Element(embedded.tag, attrib=dict(embedded.attrib), nsmap=nsmap)
     schema.extend(copy.deepcopy(child) for child in embedded)
-    for imported in schema.iter("{%s}import" % WSDL_SCHEMA, "{%s}include" % WSDL_SCHEMA):
+    for imported in schema.iter(f"{{{WSDL_SCHEMA}}}import", f"{{{WSDL_SCHEMA}}}include"):
         location = imported.get("schemaLocation")
         if location and "://" not in location:
             imported.set("schemaLocation", (wsdl.parent / location).resolve().as_uri())
@@ -50,8 +50,10 @@ def schema(tmp_path_factory):
     for name, wsdl in (("ptz", "ver20/ptz/wsdl/ptz.wsdl"), ("media", "ver10/media/wsdl/media.wsdl")):
         namespace = _embedded_schema(root / wsdl, where / f"{name}.xsd")
         imports.append(f'<xs:import namespace="{namespace}" schemaLocation="{(where / name).as_uri()}.xsd"/>')
-    (where / "both.xsd").write_text(f'<xs:schema xmlns:xs="{WSDL_SCHEMA}" targetNamespace="urn:eyevla:both">'
-                                    f'{"".join(imports)}</xs:schema>')
+    (where / "both.xsd").write_text(
+        f'<xs:schema xmlns:xs="{WSDL_SCHEMA}" targetNamespace="urn:eyevla:both">'
+        f"{''.join(imports)}</xs:schema>"
+    )
     return xmlschema.XMLSchema11(str(where / "both.xsd"))
 
 
@@ -71,7 +73,7 @@ class Capture:
 
 
 def _body_child(envelope):
-    body = envelope.find("{%s}Body" % SOAP)
+    body = envelope.find(f"{{{SOAP}}}Body")
     return body[0] if body is not None and len(body) else envelope
 
 
@@ -125,12 +127,25 @@ def test_every_ptz_and_media_request_the_mount_sends_is_valid_against_the_offici
         errors = list(schema.iter_errors(element))
         assert not errors, (_name(element), str(errors[0])[:500] if errors else "")
         checked.append(_name(element))
-    assert {"AbsoluteMove", "RelativeMove", "ContinuousMove", "Stop", "GetStatus", "GetNode", "SetPreset",
-            "GetPresets", "GetProfiles", "GetStreamUri", "GetSnapshotUri"} <= set(checked)
+    assert {
+        "AbsoluteMove",
+        "RelativeMove",
+        "ContinuousMove",
+        "Stop",
+        "GetStatus",
+        "GetNode",
+        "SetPreset",
+        "GetPresets",
+        "GetProfiles",
+        "GetStreamUri",
+        "GetSnapshotUri",
+    } <= set(checked)
 
 
 def test_the_schema_check_can_fail(schema):
-    bad = etree.fromstring(b'<p:Stop xmlns:p="http://www.onvif.org/ver20/ptz/wsdl"><p:PanTilt>maybe</p:PanTilt></p:Stop>')
+    bad = etree.fromstring(
+        b'<p:Stop xmlns:p="http://www.onvif.org/ver20/ptz/wsdl"><p:PanTilt>maybe</p:PanTilt></p:Stop>'
+    )
     assert not schema.is_valid(bad)
 
 
