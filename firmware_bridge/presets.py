@@ -121,6 +121,7 @@ def store_of(mount: Mount) -> PresetStore:
 def save_preset(mount: Mount, name: str) -> Pose:
     """Keep the mount's current pose under `name` (replacing one of that name); returns the pose.
     Refused (LimitError) outside the soft limits: a preset is a pose a look may start from."""
+    check_name(name)
     pose = mount.position()
     mount.check_target(pose)
     store_of(mount).save(name, pose)

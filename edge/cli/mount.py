@@ -23,7 +23,7 @@ _port_option = click.option(
 )
 _bridge_option = click.option(
     "--bridge", type=click.Choice(["grbl", "modbus", "onvif"]), default="grbl", show_default=True,
-    help="Firmware protocol (onvif: --port onvif://[USER@]HOST[:PORT], password in $EYEVLA_ONVIF_PASSWORD).",
+    help="Firmware protocol (onvif: --port onvif://USER@HOST:PORT, password in $EYEVLA_ONVIF_PASSWORD).",
 )  # fmt: skip
 _baud_option = click.option("--baud", type=int, default=None, help="Serial baud rate (GRBL default 115200).")
 _limits_option = click.option(

@@ -269,7 +269,7 @@ class _Numbers(click.ParamType):
 @click.command("run")
 @click.option("--port", help="Mount port: /dev/ttyUSB0, /dev/serial/by-id/..., a pty, or sim:// (mock).")
 @click.option("--bridge", type=click.Choice(["grbl", "modbus", "onvif"]),
-              help="Firmware bridge (onvif: --port onvif://[USER@]HOST[:PORT])  [default: grbl]")
+              help="Firmware bridge (onvif: --port onvif://USER@HOST:PORT)  [default: grbl]")
 @click.option("--password-file", type=click.Path(dir_okay=False),
               help="--bridge onvif: file whose first line is the camera's password  [default: "
                    "$EYEVLA_ONVIF_PASSWORD, else none]")

@@ -371,7 +371,18 @@ class GrblMount(SwitchProbe, SwitchRelease, HomingProof, GrblSession, GrblTiming
             self._read_status()
             self._write_homing_proof()
 
-    def _move_to_checked(self, target: Pose, moving: list[str]) -> None:
+    def _continuous_checked(self, target: Pose, moving: list[str], speeds: Mapping[str, float]) -> None:
+        """A feed move (G1) towards the limit at the largest requested fraction of the slowest moving axis's
+        max rate ($110-$112): one path feed for the whole move (Grbl has no per-axis feed)."""
+        rates = [self.settings.get(110 + "XYZ".index(self.axes[a].letter)) if self.axes[a].letter in "XYZ"
+                 else None for a in moving]
+        if not all(rates):
+            self._move_to_checked(target, moving)  # settings not read: the normal (rapid) move
+            return
+        feed = max(1.0, max(speeds.values()) * min(rates))  # mm/min (degrees or zoom units a minute)
+        self._move_to_checked(target, moving, motion=f"G1 F{format_number(feed)}")
+
+    def _move_to_checked(self, target: Pose, moving: list[str], motion: str = "G0") -> None:
         words = " ".join(
             f"{self.axes[a].letter}{format_number(self.axes[a].to_machine(target.value(a)))}" for a in moving
         )
@@ -384,7 +395,7 @@ class GrblMount(SwitchProbe, SwitchRelease, HomingProof, GrblSession, GrblTiming
                 raise NotHomedError(not_homed, port=self.port)
             self._move_mark = self._alarm_count
             self._target = target
-            line = f"G53 G0 {words}"
+            line = f"G53 {motion} {words}"
             self._note_motion({a: self.axes[a].to_machine(target.value(a)) for a in moving})
             try:
                 try:

@@ -102,6 +102,9 @@ def test_a_continuous_move_on_the_grbl_mock_stops_by_its_dead_man_inside_the_lim
     assert not grbl.svc.mount.continuous_active
     pan = grbl.svc.mount.position().pan_deg
     assert start < pan < grbl.svc.mount.limits.pan.max
+    # at half the axis's top speed: a feed move at half of $110 (1200 mm/min), not a rapid
+    sent = grbl.sim.lines_received
+    assert any(line.startswith("G53 G1 F600") for line in sent), sent[-5:]
 
 
 def test_stop_ends_a_continuous_move_and_a_move_replaces_one(grbl):
