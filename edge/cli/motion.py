@@ -100,13 +100,12 @@ def preset_delete(
 
 
 @click.command("continuous")
-@click.option("--pan", type=click.FloatRange(-1, 1), default=0.0, help="Pan velocity, fraction of top speed.")
-@click.option(
-    "--tilt", type=click.FloatRange(-1, 1), default=0.0, help="Tilt velocity, fraction of top speed."
-)
-@click.option(
-    "--zoom", type=click.FloatRange(-1, 1), default=0.0, help="Zoom velocity, fraction of top speed."
-)
+@click.option("--pan", type=click.FloatRange(-1, 1), default=0.0, show_default=True,
+              help="Pan velocity, a fraction of the axis's top speed (positive right).")
+@click.option("--tilt", type=click.FloatRange(-1, 1), default=0.0, show_default=True,
+              help="Tilt velocity, a fraction of the axis's top speed (positive up).")
+@click.option("--zoom", type=click.FloatRange(-1, 1), default=0.0, show_default=True,
+              help="Zoom velocity, a fraction of the axis's top speed (positive narrower).")
 @click.option(
     "--for-s",
     "duration_s",

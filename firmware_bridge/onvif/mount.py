@@ -101,6 +101,7 @@ class OnvifMount(Mount):
         )
         state = MountState.RUN if got.moving else MountState.IDLE
         parts = [
+            state.value,  # first, as a firmware's raw state line would be (`eyevla-edge status` shows it)
             f"ONVIF profile {self.link.profile_token}",
             NO_HOMING,
             f"spaces from {self.spaces.source}",

@@ -176,3 +176,25 @@ def test_presets_and_continuous_moves_on_the_onvif_camera(onvif):
     assert status == 200 and got["heading_for"]["tilt_deg"] == -45.0
     assert onvif.request("POST", "/v1/stop")[0] == 200
     assert -1.0 <= onvif.peer.ptz()["tilt"] <= 0.2
+
+
+def test_the_cli_verbs_drive_the_daemon(grbl):
+    from click.testing import CliRunner
+
+    from edge.cli.main import main
+
+    api = ["--api", grbl.server.address]
+    run = CliRunner().invoke
+    grbl.request("POST", "/v1/move", {"pan_deg": 7.0})
+    saved = run(main, ["preset", "save", "left", *api])
+    assert saved.exit_code == 0 and "saved left: pan +7.0°" in saved.output
+    assert "left" in run(main, ["preset", "list", *api]).output
+    grbl.request("POST", "/v1/move", {"pan_deg": 0.0})
+    went = run(main, ["preset", "goto", "left", *api])
+    assert went.exit_code == 0 and grbl.svc.mount.position().pan_deg == pytest.approx(7.0, abs=0.01)
+    moved = run(main, ["continuous", "--tilt", "0.2", "--for-s", "0.2", *api])
+    assert moved.exit_code == 0 and "stopped" in moved.output and not grbl.svc.mount.continuous_active
+    assert run(main, ["stop", *api]).output.strip() == "stopped"
+    missing = run(main, ["preset", "goto", "nowhere", *api])
+    assert missing.exit_code == 1 and "no preset 'nowhere'" in missing.output
+    assert run(main, ["continuous", "--pan", "3", *api]).exit_code == 2  # outside [-1, 1]: a usage error
