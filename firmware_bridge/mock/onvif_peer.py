@@ -54,6 +54,7 @@ class VirtualOnvifCamera:
         self.config = CameraConfig(
             local_ip="127.0.0.1",
             onvif_port=port,
+            rtsp_port=_closed_port(),  # no RTSP server runs: GetStreamUri names a port nobody listens on
             main_width=width,
             main_height=height,
             sub_width=width,
@@ -84,6 +85,15 @@ class VirtualOnvifCamera:
         self._server.shutdown()
         self._server.server_close()
         self.ptz.stop()
+
+
+def _closed_port() -> int:
+    """A loopback port that was free a moment ago (so a stream client is refused, not misrouted)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 class _Server(socketserver.ThreadingMixIn, http.server.HTTPServer):

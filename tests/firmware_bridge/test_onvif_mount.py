@@ -153,3 +153,12 @@ def unused_tcp_port_onvif():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def test_the_camera_falls_back_from_a_stream_that_does_not_open_to_snapshots(mount):
+    from edge.camera.snapshot import SnapshotCamera, open_onvif_camera
+
+    camera = open_onvif_camera(mount.link, PASSWORD, prefer_stream=True)  # the peer runs no RTSP server
+    assert isinstance(camera, SnapshotCamera)
+    first, second = camera.read_fresh(), camera.read_fresh()
+    assert first.image.ndim == 3 and first.image.shape[2] == 3 and second.seq == first.seq + 1
