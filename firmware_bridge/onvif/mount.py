@@ -22,7 +22,8 @@ from firmware_bridge.onvif.units import OnvifUnits, inside
 log = logging.getLogger(__name__)
 
 POLL_S = 0.05  # GetStatus while waiting for a move
-SETTLED_POLLS = 3  # a camera that reports no move status: idle once the position holds this many polls
+SETTLE_S = 1.0  # holding still this long is idle, wherever the camera is (see wait_idle)
+ARRIVED_FRACTION = 0.005  # of an axis's space: "at the target" for a camera that rounds positions
 NO_HOMING = "no homing: a PTZ camera references itself; 'homed' means it reports a position (GetStatus)"
 
 
@@ -47,6 +48,7 @@ class OnvifMount(Mount):
         for note in self.limit_notes:
             log.info("%s: %s", self.port, note)
         self._closed = False
+        self._target: Pose | None = None  # where the last move was sent (wait_idle's "arrived")
         self._refresh_homed(self._status())
 
     # ---- limits: always inside the camera's space ---------------------------------------------------
@@ -108,7 +110,7 @@ class OnvifMount(Mount):
             f"units: {self.units.source}",
         ]
         if got.moving is None:
-            parts.append("the camera reports no valid move status (idle = position holding still)")
+            parts.append("the camera reports no valid move status (idle = at the target and holding still)")
         if UNREADABLE.count:
             parts.append(f"{UNREADABLE.count} values the schema's types cannot read left out")
         if self.link.repair.repaired:
@@ -161,31 +163,48 @@ class OnvifMount(Mount):
     def _send_absolute(self, target: Pose, moving: list[str], speed: float | None) -> None:
         x, y, z = self._camera_target(target)
         zoom = z if "zoom" in moving and self.spaces.zoom is not None else None
+        self._target = target
         self.link.absolute_move(x, y, zoom, speed)
 
     def wait_idle(self, timeout: float = 30.0) -> Pose:
+        """Idle: at the target the move was sent to (within ARRIVED_FRACTION of each axis's space) and
+        either reported idle or holding still for a poll; or, wherever it is, holding still for SETTLE_S
+        (a camera that rounds positions, or whose move status says nothing usable). A reported MOVING
+        always waits. MountTimeout (after a stop) when `timeout` passes first."""
         end = time.monotonic() + float(timeout)
         last: Pose | None = None
-        still = 0
+        still_since: float | None = None
         while True:
             status = self._status()
             pose = self._pose_of(status)
-            if status.moving is False:
-                return pose
-            if status.moving is None:  # no usable move status: idle once the position holds still
-                still = still + 1 if last is not None and _same(pose, last) else 0
-                if still >= SETTLED_POLLS - 1:
+            now = time.monotonic()
+            held = last is not None and _same(pose, last)
+            still_since = (still_since or now) if held else None
+            if status.moving is not True:
+                arrived = self._target is None or self._near(pose, self._target)
+                if (arrived and (status.moving is False or held)) or (
+                    still_since is not None and now - still_since >= SETTLE_S
+                ):
+                    self._target = None
                     return pose
             last = pose
-            if time.monotonic() >= end:
+            if now >= end:
                 self.stop()
                 raise MountTimeout(
                     f"{self.port} still moving after {timeout:g} s; stopped it", port=self.port
                 )
             time.sleep(POLL_S)
 
+    def _near(self, pose: Pose, target: Pose) -> bool:
+        return all(
+            abs(pose.value(a) - target.value(a))
+            <= ARRIVED_FRACTION * (self.device_space.axis(a).max - self.device_space.axis(a).min)
+            for a in AXES
+        )
+
     def stop(self) -> None:
         self._deadman.disarm()
+        self._target = None  # a stopped move ends where it is: idle once it holds still
         self.link.stop()
 
     def close(self) -> None:

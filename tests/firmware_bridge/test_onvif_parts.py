@@ -140,3 +140,54 @@ def test_the_dead_man_fires_once_unless_renewed_and_not_after_a_disarm():
 def test_bad_velocities_and_timeouts_are_refused(args):
     with pytest.raises(MountConfigError):
         check_velocities(*args)
+
+
+class ScriptedLink:
+    """An OnvifLink stand-in whose GetStatus answers come from a script (the last one repeats)."""
+
+    def __init__(self, statuses):
+        from firmware_bridge.onvif.address import OnvifAddress
+        from firmware_bridge.onvif.repair import UnboundPrefixRepair
+
+        self.address = OnvifAddress("camera.test")
+        self.repair = UnboundPrefixRepair()
+        self.profile_token = "P"
+        self.statuses, self.sent = list(statuses), []
+
+    def spaces(self):
+        return GENERIC
+
+    def status(self):
+        return self.statuses.pop(0) if len(self.statuses) > 1 else self.statuses[0]
+
+    def absolute_move(self, x, y, zoom, speed=None):
+        self.sent.append((x, y, zoom, speed))
+
+    def stop(self):
+        self.sent.append("stop")
+
+
+def test_a_move_is_not_over_while_the_camera_has_not_reached_its_target_even_if_it_says_idle():
+    from firmware_bridge.onvif.link import PtzStatus
+    from firmware_bridge.onvif.mount import OnvifMount
+
+    script = [PtzStatus(0.0, 0.0, 0.0, False)] * 3 + [PtzStatus(0.25, 0.0, 0.0, True),
+                                                      PtzStatus(0.5, 0.0, 0.0, False)]
+    link = ScriptedLink(script)
+    mount = OnvifMount(link)  # type: ignore[arg-type]
+    result = mount.move_to(pan=85.0)  # 0.5 of the generic space; IDLE twice before it starts
+    assert link.sent == [(0.5, 0.0, None, None)]
+    assert result.pose.pan_deg == pytest.approx(85.0)
+
+
+def test_a_camera_that_reports_no_position_is_not_homed_and_refuses_to_move():
+    from firmware_bridge import MountError, NotHomedError
+    from firmware_bridge.onvif.link import PtzStatus
+    from firmware_bridge.onvif.mount import OnvifMount
+
+    mount = OnvifMount(ScriptedLink([PtzStatus(None, None, None, None)]))  # type: ignore[arg-type]
+    assert mount.homed == {"pan": False, "tilt": False, "zoom": False}
+    with pytest.raises(NotHomedError):
+        mount.move_to(10.0, 0.0, 0.0)
+    with pytest.raises(MountError, match="reports no position"):
+        mount.move_to(pan=10.0)  # the other axes would come from a position nobody knows
