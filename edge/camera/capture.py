@@ -75,7 +75,8 @@ class OpenCVCamera(ReaderThreadSource):
 
     def __init__(self, source: int | str, *, width: int | None = None, height: int | None = None,
                  fps: float | None = None, fourcc: str | None = None, max_failures: int = 10,
-                 reconnect_interval_s: float = 1.0, pace: bool | None = None, backend: int | None = None):
+                 reconnect_interval_s: float = 1.0, pace: bool | None = None, backend: int | None = None,
+                 name: str | None = None):
         if max_failures < 1:
             raise ValueError(f"max_failures = {max_failures} must be >= 1")
         if reconnect_interval_s <= 0:
@@ -83,7 +84,7 @@ class OpenCVCamera(ReaderThreadSource):
         if fourcc is not None and len(fourcc) != 4:
             raise ValueError(f"fourcc {fourcc!r} must be 4 characters, e.g. 'MJPG' or 'YUYV'")
         self.source = source
-        self.name = _describe(source)
+        self.name = name or _describe(source)  # `name`: how errors show a URL that holds a password
         self.settings = {"width": width, "height": height, "fps": fps, "fourcc": fourcc}
         self.max_failures = max_failures
         self.reconnect_interval_s = reconnect_interval_s

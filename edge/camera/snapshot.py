@@ -84,13 +84,11 @@ def open_onvif_camera(link: object, password: str | None, prefer_stream: bool = 
             if address.user and not parts.username:  # RTSP wants the credentials in the URL
                 netloc = f"{quote(address.user)}:{quote(password or '')}@{parts.netloc}"
                 uri = urlunsplit(parts._replace(netloc=netloc))
+            shown = f"camera {parts.scheme}://{parts.hostname}:{parts.port or ''}{parts.path} (ONVIF stream)"
             try:
-                return OpenCVCamera(uri)
+                return OpenCVCamera(uri, name=shown)  # the password is in `uri`, never in `shown`
             except CameraError as exc:
-                errors.append(
-                    f"stream {parts.scheme}://{parts.hostname}:{parts.port}{parts.path}: "
-                    f"{str(exc).replace(password or chr(0), '***') if password else exc}"
-                )
+                errors.append(str(exc))
     try:
         snapshot = link.snapshot_uri()  # type: ignore[attr-defined]
     except Exception as exc:
