@@ -16,8 +16,6 @@ from __future__ import annotations
 import threading
 from typing import Any
 
-from zeep import Plugin
-
 # The prefixes ONVIF's specifications and WSDLs use, and what each always stands for.
 PREFIXES = {
     "tt": "http://www.onvif.org/ver10/schema",
@@ -29,8 +27,9 @@ PREFIXES = {
 }
 
 
-class UnboundPrefixRepair(Plugin):
-    """A zeep plugin: bind undeclared well-known ONVIF prefixes in incoming envelopes. `repaired`
+class UnboundPrefixRepair:
+    """A zeep plugin (zeep calls `ingress`/`egress` on each; no zeep import here, so this bridge loads
+    without the extra): bind undeclared well-known ONVIF prefixes in incoming envelopes. `repaired`
     counts the elements fixed (shown in the mount's status detail, so a bent camera is visible)."""
 
     def __init__(self) -> None:
@@ -52,3 +51,8 @@ class UnboundPrefixRepair(Plugin):
             with self._lock:
                 self.repaired += fixed
         return envelope, http_headers
+
+    def egress(
+        self, envelope: Any, http_headers: Any, operation: Any, binding_options: Any
+    ) -> tuple[Any, Any]:
+        return envelope, http_headers  # requests go out as zeep built them
