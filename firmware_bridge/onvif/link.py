@@ -28,6 +28,7 @@ log = logging.getLogger(__name__)
 
 PTZ_NAMESPACE = "http://www.onvif.org/ver20/ptz/wsdl"
 MOVE_STATES = ("IDLE", "MOVING", "UNKNOWN")  # tt:MoveStatus, the schema's whole enumeration
+CLOCK_SKEW_WARN_S = 60.0  # a digest this far off the camera's clock is suspect (many refuse beyond 5 min)
 
 
 class _UnreadableValues(logging.Filter):
@@ -134,7 +135,17 @@ class OnvifLink:
         finally:
             quiet.setLevel(level)
         self._media = self._call_service(lambda: self._client.media(), "opening the media service")
-        profiles = self.call(self._media, "GetProfiles")
+        try:
+            profiles = self.call(self._media, "GetProfiles")
+        except AuthenticationFailed as exc:  # a skewed clock fails the digest as a wrong password does
+            skew = self.clock_skew_s()
+            if skew is not None and abs(skew) > CLOCK_SKEW_WARN_S:
+                raise AuthenticationFailed(
+                    f"{exc}; the camera's clock is {skew:+.0f} s off this machine's: set "
+                    f"its time (NTP) first",
+                    port=exc.port,
+                ) from None
+            raise
         self._answered = True
         self._pick_profile(profiles or [])
         if not self._has_ptz_service():
@@ -184,6 +195,27 @@ class OnvifLink:
             return True
         capabilities = getattr(self._client, "capabilities", None)
         return capabilities is not None and getattr(capabilities, "PTZ", None) is not None
+
+    def clock_skew_s(self) -> float | None:
+        """The camera's UTC clock minus ours, seconds (GetSystemDateAndTime, which cameras answer before
+        authentication); None when it does not say."""
+        import datetime as dt
+
+        try:
+            got = self._client.devicemgmt().GetSystemDateAndTime()
+            utc = got.UTCDateTime
+            camera = dt.datetime(
+                int(utc.Date.Year),
+                int(utc.Date.Month),
+                int(utc.Date.Day),
+                int(utc.Time.Hour),
+                int(utc.Time.Minute),
+                int(utc.Time.Second),
+                tzinfo=dt.timezone.utc,
+            )
+        except Exception:  # refused, absent or unreadable: no figure, the plain error stands
+            return None
+        return (camera - dt.datetime.now(dt.timezone.utc)).total_seconds()
 
     # ---- spaces --------------------------------------------------------------------------------
     def spaces(self) -> Spaces:
