@@ -372,6 +372,7 @@ class Mount(abc.ABC):
         with the result's `deadline`. timeout None: the move's `move_deadline`.
         """
         with self._lock:
+            self.end_continuous()  # a move replaces a continuous one, from where that one stopped
             target, moving, start = self._target_of(pan, tilt, zoom, relative=False)
             return self._execute(target, moving, clamp=clamp, wait=wait, timeout=timeout, start=start)
 
@@ -390,6 +391,7 @@ class Mount(abc.ABC):
         The target (current + delta) is checked against the soft limits before anything is sent.
         """
         with self._lock:
+            self.end_continuous()  # the step counts from where a continuous move stopped
             target, moving, start = self._target_of(pan, tilt, zoom, relative=True)
             return self._execute(target, moving, clamp=clamp, wait=wait, timeout=timeout, start=start)
 
@@ -426,7 +428,6 @@ class Mount(abc.ABC):
         checked = self.check_target(target, moving=moving, clamp=clamp)
         if not moving:
             return MoveResult(target=checked.target, pose=self.position() if wait else None)
-        self.end_continuous()  # a move replaces a continuous one: never two targets at once
         deadline = self.move_deadline(checked.target, start) if timeout is None else timeout
         self._move_to_checked(checked.target, moving)
         pose = self.wait_idle(deadline) if wait else None
@@ -446,6 +447,9 @@ class Mount(abc.ABC):
             if not moving:
                 self.end_continuous()
                 return MoveResult(target=self.position())
+            if self.continuous_active and velocities != getattr(self, "_continuous_velocities", None):
+                self.end_continuous()  # a new velocity: a queued move towards the old limit must not run on
+            self._continuous_velocities = velocities
             here = self.position()
             ends = {a: (self._limits.axis(a).max if velocities[a] > 0 else self._limits.axis(a).min)
                     for a in moving}

@@ -198,3 +198,14 @@ def test_the_cli_verbs_drive_the_daemon(grbl):
     missing = run(main, ["preset", "goto", "nowhere", *api])
     assert missing.exit_code == 1 and "no preset 'nowhere'" in missing.output
     assert run(main, ["continuous", "--pan", "3", *api]).exit_code == 2  # outside [-1, 1]: a usage error
+
+
+def test_a_renewal_with_a_new_direction_reverses_at_once(grbl):
+    grbl.request("POST", "/v1/continuous", {"pan": 0.5, "timeout_s": 5})
+    assert grbl.sim.wait_until(lambda s: s.state == "Run", timeout=5)
+    assert grbl.sim.wait_until(lambda s: s.physical_pose()[0] > 2.0, timeout=10)
+    status, got = grbl.request("POST", "/v1/continuous", {"pan": -0.5, "timeout_s": 0.3})
+    reversed_at = grbl.svc.mount.position().pan_deg  # the move towards +170 was ended (stop, idle) first
+    assert status == 200 and got["heading_for"]["pan_deg"] == grbl.svc.mount.limits.pan.min
+    assert grbl.sim.wait_until(lambda s: s.state == "Idle" and not s._planner, timeout=10)
+    assert grbl.svc.mount.position().pan_deg < reversed_at  # it went back, not on towards +170
