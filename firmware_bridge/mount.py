@@ -445,6 +445,16 @@ class Mount(abc.ABC):
         """The deadline for `home(axes)`: `homing_estimate` with its margin."""
         return Deadline(self.homing_estimate(axes))
 
+    def check_link(self, timeout_s: float = 0.5) -> str | None:
+        """Is the link to the firmware alive? None when it is, else why not (one sentence naming the
+        port). Called by `firmware_bridge.watchdog.LinkWatchdog` a few times a second from its own
+        thread, so it must be cheap, never move anything, and never wait much beyond `timeout_s`.
+        This base version asks `status()`; backends with a cheaper probe override it."""
+        status = self.status()
+        if status.state is MountState.DISCONNECTED:
+            return f"lost the link to {self.port}: {status.alarm or status.detail or 'disconnected'}"
+        return None
+
     def hold(self) -> None:
         """Pause motion (decelerate, keep the queued move); `resume()` continues it. Optional."""
         raise MountError(f"{type(self).__name__} on {self.port} has no feed hold: use stop()", port=self.port)

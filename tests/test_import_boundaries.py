@@ -50,6 +50,7 @@ LAYERS: dict[str, set[str]] = {
     "firmware_bridge.ports": set(),
     "firmware_bridge.deadlines": {"firmware_bridge.errors"},
     "firmware_bridge.mount": {"firmware_bridge.errors", "firmware_bridge.deadlines"},
+    "firmware_bridge.watchdog": FW_BASE,  # above the interface, beside the backends: it watches any Mount
     "firmware_bridge.grbl": FW_BASE | {"firmware_bridge.ports"},
     "firmware_bridge.modbus": FW_BASE | {"firmware_bridge.ports"},
     "firmware_bridge.mock": FW_BASE | {"firmware_bridge.grbl.protocol", "firmware_bridge.modbus.profile"},

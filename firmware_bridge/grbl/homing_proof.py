@@ -102,16 +102,26 @@ class HomingProof:
         self._save_records(records)
 
     def _proven_homed_axes(self) -> list[str]:
-        """The axes the record says this bridge homed, if the board still carries its marker."""
-        record = self._load_records().get(_port_key(self.port))
-        if not isinstance(record, dict):
-            return []
+        """The axes the record says this bridge homed, if the board still carries its marker.
+
+        The record is looked up by the marker itself, not only by the port's device node: a board
+        unplugged and plugged back may come up under another node (/dev/ttyUSB1 behind the same by-id
+        link), and three random offsets matching to 1/1000 name the board that carries them."""
+        records = self._load_records()
         g92 = self._read_g92()
-        want = record.get("g92")
-        if g92 is None or not isinstance(want, list) or len(want) != 3:
-            return []
-        if not any(abs(v) > _MATCH_MM for v in g92):
+        if g92 is None or not any(abs(v) > _MATCH_MM for v in g92):
             return []  # cleared: the board reset or power-cycled since
-        if any(abs(a - float(b)) > _MATCH_MM for a, b in zip(g92, want, strict=True)):
-            return []
-        return [a for a in record.get("axes", []) if a in AXES]
+        mine = records.get(_port_key(self.port))
+        for record in [mine, *(r for r in records.values() if r is not mine)]:
+            if isinstance(record, dict) and _marker_matches(record.get("g92"), g92):
+                return [a for a in record.get("axes", []) if a in AXES]
+        return []
+
+
+def _marker_matches(want: Any, g92: tuple[float, float, float]) -> bool:
+    if not isinstance(want, list) or len(want) != 3:
+        return False
+    try:
+        return all(abs(a - float(b)) <= _MATCH_MM for a, b in zip(g92, want, strict=True))
+    except (TypeError, ValueError):
+        return False

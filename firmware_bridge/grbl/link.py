@@ -6,6 +6,7 @@ import contextlib
 import logging
 import queue
 import threading
+import time
 from typing import Any
 
 import serial
@@ -22,13 +23,16 @@ _MAX_LINE = 512  # bytes without a newline before the reader gives up on a line 
 
 class GrblLink:
     """One open serial port: writes bytes, and a reader thread that only reads lines and queues
-    them (`lines`); when the port fails it queues `_LOST` and keeps the exception in `lost`."""
+    them (`lines`); when the port fails it queues `_LOST` and keeps the exception in `lost`.
+    `last_rx` is the `time.monotonic()` of the last byte received (the link's opening before any):
+    the watchdog's measure of silence."""
 
     def __init__(self, port: serial.SerialBase, name: str) -> None:
         self._port = port
         self.name = name
         self.lines: queue.Queue[Any] = queue.Queue()
         self.lost: BaseException | None = None
+        self.last_rx = time.monotonic()
         self._closing = False
         self._write_lock = threading.Lock()
         self._thread = threading.Thread(target=self._read_loop, name=f"grbl-reader {name}", daemon=True)
@@ -46,6 +50,7 @@ class GrblLink:
                 return
             if not data:
                 continue
+            self.last_rx = time.monotonic()
             buf += data
             while True:
                 end = buf.find(b"\n")

@@ -38,8 +38,10 @@ from firmware_bridge.errors import (
     PortBusy,
 )
 from firmware_bridge.grbl.axes import AxisMap
+from firmware_bridge.grbl.busy_wait import BusyWait
 from firmware_bridge.grbl.homing_proof import HomingProof
 from firmware_bridge.grbl.link import GrblLink, keep_dtr_on_close
+from firmware_bridge.grbl.link_check import GrblLinkCheck
 from firmware_bridge.grbl.probe import SwitchProbe
 from firmware_bridge.grbl.protocol import (
     RT_CYCLE_START,
@@ -62,10 +64,12 @@ from firmware_bridge.ports import busy_message, permission_hint
 log = logging.getLogger(__name__)
 
 
-class GrblMount(SwitchProbe, SwitchRelease, HomingProof, GrblSession, GrblTiming, Mount):
+class GrblMount(GrblLinkCheck, BusyWait, SwitchProbe, SwitchRelease, HomingProof, GrblSession, GrblTiming,
+                Mount):
     """A `Mount` driven by Grbl 1.1. Open with `GrblMount.open(url)` or `open_mount(url)`.
 
-    `simulator` is the `GrblSimulator` when opened with `sim://` (else None).
+    `simulator` is the `GrblSimulator` when opened with `sim://` (else None). `busy_waits` lists the
+    waits for a board found moving (`firmware_bridge.grbl.busy_wait`): (message, seconds).
     """
 
     def __init__(
@@ -79,8 +83,11 @@ class GrblMount(SwitchProbe, SwitchRelease, HomingProof, GrblSession, GrblTiming
         poll_s: float = 0.02,
         origin: Mapping[str, float] | None = None,
         state_dir: str | os.PathLike[str] | None = None,
+        busy_wait_s: float = 300.0,
     ) -> None:
         super().__init__(link.name, limits)
+        self.busy_wait_s = float(busy_wait_s)
+        self.busy_waits: list[tuple[str, float]] = []
         self.state_dir = Path(state_dir) if state_dir is not None else None
         self._limits_given = limits is not None
         if retries < 1:
@@ -129,7 +136,8 @@ class GrblMount(SwitchProbe, SwitchRelease, HomingProof, GrblSession, GrblTiming
 
         simulator: a started `GrblSimulator` to open instead (`url` then only names the port;
         `open_mount` does this for `sim://?options`); owns_simulator: close it with the mount."""
-        known = {"reply_timeout_s", "status_timeout_s", "retries", "poll_s", "origin", "state_dir"}
+        known = {"reply_timeout_s", "status_timeout_s", "retries", "poll_s", "origin", "state_dir",
+                 "busy_wait_s"}
         unknown = set(opts) - known
         if unknown:
             raise MountConfigError(
@@ -205,6 +213,8 @@ class GrblMount(SwitchProbe, SwitchRelease, HomingProof, GrblSession, GrblTiming
             # the banner of a board that booted as the port opened, not the one our own reset of a
             # stray hold (below) brings
             booted_on_open = self._banner_seen
+            if self._status is not None and self._status.state in ("Run", "Jog"):
+                self._wait_while_moving("on connect")  # `$$` and `$I` need Idle (error:8)
             if self._status is not None and self._status.state in ("Hold", "Door"):
                 self._clear_stray_hold("on connect")  # a held Grbl answers no line, `$I` included
             self._identify()
@@ -340,6 +350,7 @@ class GrblMount(SwitchProbe, SwitchRelease, HomingProof, GrblSession, GrblTiming
         with self._io:
             self._homing_active = True
             try:
+                self._wait_while_moving("before homing")  # `$H` and `$N=` need Idle (error:8)
                 self._clear_stray_hold("before homing")  # a held Grbl never starts the cycle
                 self._home_line(line, axes, timeout)  # backs an axis off a switch on ALARM:8
             except FirmwareError as exc:

@@ -230,6 +230,9 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         self._running = False
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
+        self._close_port()
+
+    def _close_port(self) -> None:
         for fd in (self._master, self._slave):
             with contextlib.suppress(OSError):
                 os.close(fd)
@@ -241,6 +244,39 @@ class GrblSimulator(GcodeMixin, MotionMixin):
     def disconnect(self) -> None:
         """Fault: the cable is pulled now (the pty closes under the client)."""
         self.close()
+
+    def unplug(self) -> None:
+        """Fault: the USB cable is pulled, the board keeps power: the pty closes under the client (a
+        hang-up: its reads fail) and `link` disappears, while the firmware runs on with its state (motion,
+        position, G92 marker). `replug()` brings the port back."""
+        with self._lock:
+            self._unplugged = True
+            self._close_port()
+
+    def replug(self) -> None:
+        """The cable goes back in: a new pty (`path` may change, as a USB device node may) and `link`
+        pointing at it again; the firmware is as the unplug left it (no reset: no DTR edge on a pty)."""
+        with self._lock:
+            self._master, self._slave = os.openpty()
+            tty.setraw(self._slave, termios.TCSANOW)
+            self.path = os.ttyname(self._slave)
+            if self.link is not None:
+                with contextlib.suppress(FileNotFoundError):
+                    self.link.unlink()
+                self.link.symlink_to(self.path)
+            self._unplugged = False
+
+    _unplugged = False
+
+    def run_line(self, line: str) -> None:
+        """Another program on the port (before this client opened it) sends `line`: it runs as any line
+        does, and its reply went to that program, so the client never reads it."""
+        with self._lock:
+            self._swallow_replies += 1
+            self._rx += line.encode("ascii") + b"\n"
+            self._execute_lines()
+
+    _swallow_replies = 0
 
     def __enter__(self) -> GrblSimulator:
         return self.start()
@@ -313,9 +349,15 @@ class GrblSimulator(GcodeMixin, MotionMixin):
             busy = self._block is not None or self._homing is not None or self._out or self._rx
             busy = busy or self._critical_msg_at is not None or self._boot_at is not None
             try:
-                ready, _, _ = select.select([self._master], [], [], self._tick_s if busy else 0.02)
-                data = os.read(self._master, 1024) if ready else b""
+                if self._unplugged:  # no port: the firmware runs on, hearing nothing
+                    time.sleep(self._tick_s)
+                    data = b""
+                else:
+                    ready, _, _ = select.select([self._master], [], [], self._tick_s if busy else 0.02)
+                    data = os.read(self._master, 1024) if ready else b""
             except (OSError, ValueError):
+                if self._unplugged:
+                    continue
                 break
             now = time.monotonic()
             dt = min(now - last, 0.05)
@@ -351,8 +393,8 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         chunks = bytearray()
         while self._out and self._out[0][0] <= now:
             chunks += self._out.popleft()[1]
-        if not chunks:
-            return True
+        if not chunks or self._unplugged:
+            return True  # unplugged: what the firmware prints goes nowhere
         f = self.faults
         out = bytearray()
         for b in chunks:
@@ -371,6 +413,9 @@ class GrblSimulator(GcodeMixin, MotionMixin):
 
     def _emit(self, line: str) -> None:
         if self.faults.mute:
+            return
+        if self._swallow_replies and (line == "ok" or line.startswith("error:")):
+            self._swallow_replies -= 1  # the reply to `run_line`: its sender read it
             return
         self._out.append((time.monotonic() + self.faults.reply_delay_s, (line + "\r\n").encode("ascii")))
 

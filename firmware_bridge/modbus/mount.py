@@ -18,13 +18,14 @@ from firmware_bridge.errors import (
     NotHomedError,
 )
 from firmware_bridge.modbus.bus import DriveBus
+from firmware_bridge.modbus.link_check import ModbusLinkCheck
 from firmware_bridge.modbus.profile import PR0_BLOCK, AxisDrive, Cmd, Reg, StatusBit, from_int32, to_int32
 from firmware_bridge.modbus.timing import ModbusTiming
 from firmware_bridge.mount import AXES, Mount, MountState, MountStatus, Pose, SoftLimits
 
 
 # ---- the mount ------------------------------------------------------------------------------------
-class ModbusMount(ModbusTiming, Mount):
+class ModbusMount(ModbusLinkCheck, ModbusTiming, Mount):
     """A pan-tilt-zoom mount whose axes are Modbus stepper drives in PR mode.
 
     Homed means: this drive completed a homing cycle since it powered up (its HOMING_DONE bit) and
