@@ -156,7 +156,7 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
         return open_mount(config.port, bridge=config.bridge, limits=limits)
 
     service_box: list[Any] = []
-    camera = None
+    camera = server = None
     try:
         service = Service(config, mount_factory, lambda: grab(), runtime, camera_model=camera_model,
                           notifier=notifier,
@@ -164,6 +164,10 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
         service_box.append(service)
         service.recorder = recorder
         service.live = live
+        # listening from the start: during start-up homing /healthz answers 503 "homing" with progress
+        server = ApiServer(service, config)
+        server.start()
+        service.set_stage("opening")
         service.open_mount()
         notifier.status("opening the camera")
         is_sim = str(config.camera).startswith("sim:")
@@ -179,9 +183,9 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
         if live is not None:  # /camera/live: the newest frame, never one the look waits for
             live.frame_source = camera.read_latest
         service.start(home=config.home_on_start, warm=warm)
-        server = ApiServer(service, config)
-        server.start()
     except (MountError, ServiceError, CameraError, ValueError, OSError) as exc:
+        if server is not None:
+            server.stop()
         _close_all(service_box, camera, recorder, live)
         raise click.ClickException(f"start-up failed: {exc}") from None
     return Daemon(config, service, server, camera, notifier, recorder, live)
@@ -258,6 +262,9 @@ class _Numbers(click.ParamType):
 @click.option("--home-on-start", type=click.Choice(["auto", "always", "never"]), help="Home at start-up.")
 @action_source_option(help="Default action source  [default: model]")
 @click.option("--park/--no-park", default=None, help="Park at home_pose on shutdown  [default: park]")
+@click.option("--reconnect/--no-reconnect", default=None,
+              help="Reopen a lost mount by itself, homing again where the board was reset  "
+                   "[default: reconnect]")
 @click.option("--threads", type=int, help=THREADS_HELP + "  [default: 0]")
 @click.option("--queue-size", type=int, help="Requests that may wait for the mount  [default: 4]")
 @click.option("--deadline-s", type=float, help="Longest time a request may take, seconds  [default: 30]")

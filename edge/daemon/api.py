@@ -197,17 +197,10 @@ class Api:
         return recorder.label(body.get("look_id"), body.get("box"), body.get("verdict"))
 
     def _health(self) -> tuple[int, str, bytes, dict[str, str]]:
-        """200 only while the service loop runs AND the mount is connected; `loop_ok` tells a liveness
-        probe whether restarting the daemon would help (it would not for an unplugged mount)."""
-        loop_ok, reason = self.service.healthy()
-        connected = self.service.mount is not None
-        if loop_ok and not connected:
-            reason = f"the mount is disconnected ({getattr(self.service, '_mount_lost', None) or 'lost'})"
-        body: dict[str, Any] = {"ok": loop_ok and connected, "loop_ok": loop_ok, "mount_connected": connected,
-                                "reason": reason}
-        if not body["ok"]:
-            body["fix"] = ("reconnect the mount, then POST /v1/home" if loop_ok
-                           else "restart the daemon (systemctl restart eyevla-edge); see its log")
+        """200 only while the service loop runs, the mount is connected and no homing runs (503 with
+        `reason` "homing" and `progress` during one); `loop_ok` tells a liveness probe whether
+        restarting the daemon would help (it would not for an unplugged mount). See `Service.health`."""
+        body = self.service.health()
         return _json(200 if body["ok"] else 503, body)
 
     def _frame(self, query: dict[str, list[str]]) -> tuple[int, str, bytes, dict[str, str]]:

@@ -117,6 +117,7 @@ class EdgeConfig:
     tilt_limits_deg: tuple[float, float] | None = None
     zoom_limits_units: tuple[float, float] | None = None
     home_on_start: str = "auto"              # one of HOME_ON_START
+    reconnect: bool = True                   # reopen a lost mount by itself (and re-home where needed)
     park: bool = True                        # move to home_pose on shutdown
     queue_size: int = 4                      # requests waiting behind the current one
     deadline_s: float = 30.0                 # default (and largest) time a request may take

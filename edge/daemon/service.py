@@ -4,7 +4,9 @@ A look: bring the mount to the start pose, grab a fresh frame, decide with the l
 soft limits still allow from the current pose), move, wait until idle and settled, grab the after-
 frame, answer. A full queue answers `Busy` at once; every request has a deadline. Any failure answers
 the caller with a `ServiceError` that says what happened and what to do, and leaves the mount stopped;
-after an alarm or a lost link the next request says "home first", and `home` reopens a lost link.
+after an alarm the next request says "home first". A lost link is noticed by the link watchdog while
+nothing runs, and the worker reconnects (and re-homes where the proof is gone) by itself
+(`edge.daemon.mount_link`); `home` reopens a lost link at once.
 
 Only the worker thread commands motion (look, home, move). `stop_motion`, `status` and the frame
 store may be used from any thread. The worker's loop is what vouches for the daemon to systemd: it
@@ -37,6 +39,7 @@ from edge.daemon.errors import (
 from edge.daemon.frames import FrameStore
 from edge.daemon.job import Job
 from edge.daemon.logs import Metrics, log_event, pose_text
+from edge.daemon.mount_link import STARTING, MountLink
 from edge.daemon.requests import RequestHandlers
 from edge.daemon.sdnotify import Notifier
 from firmware_bridge import (
@@ -58,7 +61,7 @@ FrameGrabber = Callable[[], np.ndarray]
 DECISION_MARGIN = 2.0
 
 
-class Service(RequestHandlers):
+class Service(MountLink, RequestHandlers):
     """The daemon: owns the mount (reopened through `mount_factory` after a lost link), the frame
     grabber and the runtime, and serves requests one at a time on its worker thread.
 
@@ -92,6 +95,8 @@ class Service(RequestHandlers):
         self._last_error: str | None = None
         self._grab_lock = threading.Lock()  # camera objects need not be thread-safe
         self.decision_s: float | None = None  # how long the warm-up decision took
+        self.stage = "created"
+        self._init_link()
 
     # ------------------------------------------------------------------ mount handle
     @property
@@ -120,8 +125,10 @@ class Service(RequestHandlers):
     def _require_mount(self) -> Mount:
         mount = self._mount
         if mount is None:
-            raise MountUnavailable(f"the mount is not connected ({self._mount_lost})",
-                                   fix="reconnect it, then POST /v1/home to reopen and home")
+            fix = ("the daemon reconnects by itself once the mount is back on its port: check the cable "
+                   "and the power (GET /healthz); POST /v1/home retries at once" if self.config.reconnect
+                   else "reconnect it, then POST /v1/home to reopen and home")
+            raise MountUnavailable(f"the mount is not connected ({self._mount_lost})", fix=fix)
         return mount
 
     def grab(self) -> np.ndarray:
@@ -151,19 +158,26 @@ class Service(RequestHandlers):
         """Open the mount, home it (home = auto: when not homed; always; never), warm the model with
         one decision, start the worker. Raises ServiceError/MountError when start-up fails."""
         self.notifier.status("opening the mount")
+        self.set_stage("opening")
         mount = self._mount or self.open_mount()
         log_event("mount_open", port=mount.port, homed=all(mount.homed.values()))
+        for note, seconds in getattr(mount, "busy_waits", ()):  # a board found still moving
+            self.link_event("waited_for_board", level="warning", port=mount.port, s=round(seconds, 1),
+                            message=note)
+        self.watchdog.start()
         if home == "always" or (home == "auto" and not all(mount.homed.values())):
             self.notifier.status("homing")
+            deadline = self._floored(mount.homing_deadline())
+            self.set_stage("homing", float(deadline))
             log_event("homing", reason="start-up", homed=dict(mount.homed))
             t0 = time.monotonic()
-            deadline = self._floored(mount.homing_deadline())
             # the homing and the move to home_pose may outlast TimeoutStartSec: ask systemd for them
             self.notifier.extend_timeout(float(deadline) + EXTEND_SLACK_S, "homing")
             pose = mount.home(timeout=deadline)
             log_event("homed", ms=(time.monotonic() - t0) * 1000, pose=pose_text(pose))
             self._to_home_pose(mount)
         if warm:
+            self.set_stage("warming")
             self.notifier.status("warming the model")
             t0 = time.monotonic()
             frame = self.grab()
@@ -173,6 +187,8 @@ class Service(RequestHandlers):
                       look_deadline_s=self.config.deadline_s + self.decision_allowance_s())
         self._worker = threading.Thread(target=self._run, name="eyevla-service", daemon=True)
         self._worker.start()
+        self.set_stage("ready")
+        self.metrics.set_gauge("eyevla_mount_homed", 1 if all(mount.homed.values()) else 0)
 
     def shutdown(self, park: bool | None = None) -> None:
         """Stop taking requests, abort the current one (the mount decelerates), answer the queued
@@ -180,6 +196,8 @@ class Service(RequestHandlers):
         if self._closing.is_set():
             return
         self._closing.set()
+        self.set_stage("stopping")
+        self.watchdog.close()
         self.notifier.stopping("stopping")
         self._abort.set()
         if self._current is not None and self._mount is not None:
@@ -240,6 +258,9 @@ class Service(RequestHandlers):
         """Queue a request; Busy at once when the queue is full, ShuttingDown when stopping."""
         if self._closing.is_set():
             raise ShuttingDown("the daemon is shutting down", fix="retry when it is back")
+        if self.stage in STARTING:
+            raise ServiceError(f"the daemon is starting ({self.stage})", code="starting", http_status=503,
+                               fix="wait until GET /healthz answers 200; it shows the progress")
         limit = self.config.deadline_s
         if kind == "look":  # its decisions take what the model takes (measured at warm-up)
             limit += self.decision_allowance_s() * int(params.get("max_looks") or 1)
@@ -298,7 +319,9 @@ class Service(RequestHandlers):
             "queue_size": self.config.queue_size,
             "current_request": self._current.id if self._current else None,
             "last_error": self._last_error,
-            "healthy": self.healthy()[0],
+            "healthy": self.health()["ok"],
+            "stage": self.stage,
+            "link": self.link_status(),
         }
         if mount is not None:
             status = mount.status()
@@ -355,8 +378,9 @@ class Service(RequestHandlers):
     def _run(self) -> None:
         while not self._closing.is_set():
             self._beat()
+            self._reconnect_if_due()
             try:
-                job = self._queue.get(timeout=0.5)
+                job = self._queue.get(timeout=0.5 if self._mount is not None else 0.25)
             except queue.Empty:
                 continue
             if job is None:
@@ -438,7 +462,10 @@ class Service(RequestHandlers):
         with self._mount_lock:
             old, self._mount = self._mount, None
             self._mount_lost = why
-        log_event("mount_lost", level="error", port=old.port if old else None, reason=why)
+        self.link_event("mount_lost", level="error", port=old.port if old else None, reason=why)
+        self._next_attempt = 0.0
+        if not self._closing.is_set():
+            self.set_stage("lost")
         if old is not None:
             _quietly(old.close)
 

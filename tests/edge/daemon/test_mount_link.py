@@ -1,0 +1,185 @@
+"""Issue 32 on the mock, daemon side: an idle daemon notices a pulled cable (/healthz 503, a mount_lost
+event), reconnects by itself when the board is back on the same path (homing again only after a power
+cycle, keeping the proof otherwise), and answers /healthz 503 "homing" during start-up homing."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from edge.daemon.api import ApiClient, ApiServer
+from edge.daemon.config import EdgeConfig, load_config
+from edge.daemon.service import Service
+from firmware_bridge.grbl.mount import GrblMount
+from firmware_bridge.mock import GrblSimulator
+
+FAST = dict(status_timeout_s=0.05, reply_timeout_s=1.0, poll_s=0.005)
+
+
+class Daemon:
+    """A Service + ApiServer on the board behind `link`, opened by that path as `run --port` does."""
+
+    def __init__(self, link: str, **config):
+        self.config = EdgeConfig(**{**dict(port=link, listen="127.0.0.1:0", settle_ms=0, deadline_s=10,
+                                           move_timeout_s=5, park=False), **config})
+        self.svc = Service(self.config, lambda: GrblMount.open(link, **FAST),
+                           lambda: np.zeros((8, 8, 3), np.uint8), runtime=None)
+        self.svc.start(home="auto", warm=False)
+        self.server = ApiServer(self.svc, self.config)
+        self.server.start()
+        self.client = ApiClient(self.server.address, timeout_s=20)
+
+    def health(self) -> tuple[int, dict]:
+        status, _, raw = self.client.request("GET", "/healthz")
+        return status, json.loads(raw)
+
+    def wait_health(self, want: int, seconds: float = 20.0) -> dict:
+        end = time.monotonic() + seconds
+        while True:
+            status, body = self.health()
+            if status == want or time.monotonic() > end:
+                assert status == want, body
+                return body
+            time.sleep(0.05)
+
+    def events(self) -> list[str]:
+        return [e["event"] for e in self.client.call("GET", "/v1/status")["link"]["events"]]
+
+    def stop(self) -> None:
+        self.server.stop()
+        self.svc.shutdown()
+
+
+@pytest.fixture
+def rig(tmp_path):
+    with GrblSimulator(fast=True, link=tmp_path / "ttyGRBL") as sim:
+        d = Daemon(str(sim.link))
+        try:
+            yield sim, d
+        finally:
+            d.stop()
+
+
+def homing_lines(sim: GrblSimulator) -> int:
+    return sum(1 for line in sim.lines_received if line.startswith("$H"))
+
+
+def test_an_idle_daemon_notices_a_pulled_cable(rig):
+    sim, d = rig
+    assert d.health()[0] == 200
+    sim.unplug()
+    body = d.wait_health(503)  # no request touched the mount
+    assert body["mount_connected"] is False and "lost the link" in body["reason"]
+    assert "reconnects by itself" in body["fix"]
+    status = d.client.call("GET", "/v1/status")
+    assert status["healthy"] is False and status["stage"] in ("lost", "reconnecting")
+    assert "mount_lost" in d.events()
+    assert 'eyevla_mount_events_total{event="mount_lost"} 1' in d.svc.metrics.render()
+    code, _, raw = d.client.request("POST", "/v1/move", body={"pan_deg": 5})
+    assert code == 503 and "reconnects by itself" in json.loads(raw)["fix"]
+
+
+def test_a_board_back_after_a_power_cycle_is_reconnected_and_homed_again(rig):
+    sim, d = rig
+    sim.unplug()
+    d.wait_health(503)
+    sim.power_cycle()  # the G92 marker is gone with the reset (and the mock's line log starts anew)
+    sim.replug()
+    d.wait_health(200)
+    events = d.events()
+    assert events.index("mount_reconnected") < events.index("homed")
+    assert homing_lines(sim) == 1
+    assert all(d.svc.mount.homed.values())
+    assert d.client.call("POST", "/v1/move", {"pan_deg": 5})["pose"]["pan_deg"] == pytest.approx(5.0)
+
+
+def test_a_board_that_kept_power_keeps_its_homing_proof_under_a_new_device_node(rig):
+    sim, d = rig
+    before, node = homing_lines(sim), sim.path
+    sim.unplug()
+    d.wait_health(503)
+    taken = os.openpty()  # the old node stays taken: the board comes back under another, the link follows
+    try:
+        sim.replug()
+        assert sim.path != node
+        d.wait_health(200)
+    finally:
+        for fd in taken:
+            os.close(fd)
+    assert "homing_proof_kept" in d.events()
+    assert homing_lines(sim) == before and all(d.svc.mount.homed.values())
+
+
+def test_a_board_that_stops_answering_is_lost_and_found_again(rig):
+    sim, d = rig
+    sim.faults.mute = True
+    body = d.wait_health(503)
+    assert "no answer" in body["reason"]
+    sim.faults.mute = False
+    d.wait_health(200)
+    assert all(d.svc.mount.homed.values())
+
+
+def test_no_reconnect_when_switched_off(tmp_path):
+    with GrblSimulator(fast=True, link=tmp_path / "ttyGRBL") as sim:
+        d = Daemon(str(sim.link), reconnect=False)
+        try:
+            sim.unplug()
+            d.wait_health(503)
+            sim.replug()
+            time.sleep(1.0)  # several turns of the worker's loop
+            assert d.health()[0] == 503 and d.svc.mount is None
+        finally:
+            d.stop()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_healthz_answers_homing_during_start_up_homing(tmp_path):
+    from edge.cli.run import assemble
+
+    # homing at a slow seek: a second or more of cycle, during which the API must already answer
+    with GrblSimulator(fast=True, seek_mm_min=6000.0, feed_mm_min=3000.0, link=tmp_path / "ttyGRBL") as sim:
+        port = free_port()
+        config = load_config(None, {"port": str(sim.link), "camera": "sim:generate?seed=1&w=224&h=168",
+                                    "listen": f"127.0.0.1:{port}", "settle_ms": 0.0, "park": False},
+                             default_path=tmp_path / "none.toml")
+        out: dict = {}
+        starter = threading.Thread(target=lambda: out.setdefault("daemon", assemble(config, runtime=object(),
+                                                                                   warm=False)))
+        starter.start()
+        client = ApiClient(f"127.0.0.1:{port}", timeout_s=5)
+        seen = []
+        while starter.is_alive():
+            try:
+                status, _, raw = client.request("GET", "/healthz")
+            except Exception:
+                time.sleep(0.02)
+                continue
+            seen.append((status, json.loads(raw)))
+            if seen[-1][1].get("reason") == "homing":
+                stage = client.call("GET", "/v1/status")["stage"]
+                code, _, refused = client.request("POST", "/v1/move", body={"pan_deg": 1})
+                break
+            time.sleep(0.02)
+        starter.join()
+        daemon = out["daemon"]
+        try:
+            homing = [body for status, body in seen if body.get("reason") == "homing"]
+            assert homing and all(status == 503 for status, body in seen if body in homing)
+            assert homing[0]["progress"]["stage"] == "homing" and "deadline_s" in homing[0]["progress"]
+            assert stage == "homing"
+            assert code == 503 and json.loads(refused)["error"] == "starting"
+            assert client.call("GET", "/healthz")["ok"] is True
+        finally:
+            daemon.stop()
