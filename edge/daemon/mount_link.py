@@ -57,7 +57,14 @@ class MountLink:
     def set_stage(self, stage: str, expected_s: float | None = None) -> None:
         """Enter `stage`; `expected_s`: how long it should take (homing), for /healthz's progress."""
         self.stage, self._stage_since, self._homing_expected_s = stage, time.monotonic(), expected_s
-        self.metrics.set_gauge("eyevla_mount_connected", 0 if self._mount is None else 1)
+        self.update_link_gauges()
+
+    def update_link_gauges(self) -> None:
+        """/metrics' eyevla_mount_connected and eyevla_mount_homed, as they are now."""
+        mount = self._mount
+        self.metrics.set_gauge("eyevla_mount_connected", 0 if mount is None else 1)
+        homed = mount is not None and all(mount.homed.values())
+        self.metrics.set_gauge("eyevla_mount_homed", 1 if homed else 0)
 
     def _progress(self) -> dict[str, Any]:
         elapsed = time.monotonic() - self._stage_since
@@ -134,7 +141,6 @@ class MountLink:
         elif self.config.home_on_start != "never":
             self._rehome(mount)
         self.set_stage("ready")
-        self.metrics.set_gauge("eyevla_mount_homed", 1 if all(mount.homed.values()) else 0)
 
     def _rehome(self, mount: Mount) -> None:
         self.set_stage("rehoming", float(mount.homing_deadline()))

@@ -188,7 +188,6 @@ class Service(MountLink, RequestHandlers):
         self._worker = threading.Thread(target=self._run, name="eyevla-service", daemon=True)
         self._worker.start()
         self.set_stage("ready")
-        self.metrics.set_gauge("eyevla_mount_homed", 1 if all(mount.homed.values()) else 0)
 
     def shutdown(self, park: bool | None = None) -> None:
         """Stop taking requests, abort the current one (the mount decelerates), answer the queued
@@ -373,6 +372,7 @@ class Service(MountLink, RequestHandlers):
     # ------------------------------------------------------------------ the worker
     def _beat(self) -> None:
         self._last_beat = time.monotonic()
+        self.update_link_gauges()
         self.notifier.watchdog_if_due()  # never raises: a missing manager must not stop the loop
 
     def _run(self) -> None:

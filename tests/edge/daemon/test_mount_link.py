@@ -80,7 +80,9 @@ def test_an_idle_daemon_notices_a_pulled_cable(rig):
     status = d.client.call("GET", "/v1/status")
     assert status["healthy"] is False and status["stage"] in ("lost", "reconnecting")
     assert "mount_lost" in d.events()
-    assert 'eyevla_mount_events_total{event="mount_lost"} 1' in d.svc.metrics.render()
+    metrics = d.svc.metrics.render()
+    assert 'eyevla_mount_events_total{event="mount_lost"} 1' in metrics
+    assert "eyevla_mount_connected 0" in metrics and "eyevla_mount_homed 0" in metrics
     code, _, raw = d.client.request("POST", "/v1/move", body={"pan_deg": 5})
     assert code == 503 and "reconnects by itself" in json.loads(raw)["fix"]
 
@@ -97,6 +99,8 @@ def test_a_board_back_after_a_power_cycle_is_reconnected_and_homed_again(rig):
     assert homing_lines(sim) == 1
     assert all(d.svc.mount.homed.values())
     assert d.client.call("POST", "/v1/move", {"pan_deg": 5})["pose"]["pan_deg"] == pytest.approx(5.0)
+    metrics = d.svc.metrics.render()
+    assert "eyevla_mount_connected 1" in metrics and "eyevla_mount_homed 1" in metrics
 
 
 def test_a_board_that_kept_power_keeps_its_homing_proof_under_a_new_device_node(rig):

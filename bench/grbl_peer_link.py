@@ -1,0 +1,423 @@
+"""Issue 32 on real Grbl 1.1h (the peer in ../shared/peers/grbl): the mount link scenarios and a fault soak.
+
+    python bench/grbl_peer_link.py [--exe GRBL_SIM_EXE] [--soak N] [--fast-rates] [--seed S]
+
+The board is the peer's grbl_sim.exe behind socat (a pty, as its README launches it); the "cable" is a
+second socat relaying that pty to the port the daemon opens (`--port`), so pulling it (SIGTERM to that
+socat: the port's link vanishes, the daemon's pty hangs up) leaves the board powered with its state, and
+a board reset is the simulator restarted (a power cycle: the position and the G92 marker gone). The
+daemon is `python -m edge.cli run` in a subprocess on the reference bundle and a virtual camera.
+
+Scenarios (each prints one line with its figures): idle cable pull (503 within 2 s, healthy again with
+the homing proof kept), a board that stops answering (SIGSTOP, then SIGCONT), a power cycle (healthy
+and homed within the homing cycle + 10 s), start-up while
+another program's move runs (comes up once it ends), /healthz 503 "homing" during start-up homing, and a
+start-up while a killed process's back-off jog runs with $20 left off (waits, restores, comes up). The
+soak then injects N random faults (cable pull/replug, board reset, SIGKILL and SIGTERM mid-move) between
+looks and moves, sampling /v1/status at 10 Hz for a pose outside the soft limits or motion while
+unhomed, and prints the counts. Needs socat and a built peer (the peer's build.sh; default path
+/tmp/grblpeer/grbl/grbl/sim/grbl_sim.exe); says so and exits 2 without them. Figures are for the
+machine it runs on: name its CPU with them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import serial
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_EXE = "/tmp/grblpeer/grbl/grbl/sim/grbl_sim.exe"
+# the peer README's launch settings; --fast-rates adds quicker rates so a soak gets more faults an hour
+PEER_SETTINGS = {22: 1, 20: 1, 21: 0, 23: 4, 130: 360, 131: 180, 132: 1000}
+FAST_RATES = {110: 2000, 111: 2000, 112: 4000, 120: 200, 121: 200, 122: 400, 25: 1500, 24: 300}
+LIMITS = {"pan_deg": (-170.0, 170.0), "tilt_deg": (-45.0, 45.0), "zoom_units": (0.0, 900.0)}
+
+
+class Peer:
+    """The board (grbl_sim behind socat) and the cable (a socat relay to `port`)."""
+
+    def __init__(self, exe: str, work: Path):
+        self.exe, self.work = exe, work
+        self.board_link, self.port = str(work / "board"), str(work / "ttyGRBL")
+        self.board = self.cable = None
+
+    def power_on(self) -> None:
+        env = {**os.environ, "GRBL_SIM_SWITCH": "-178,180"}
+        self.board = subprocess.Popen(
+            ["nice", "-n", "19", "socat", f"pty,raw,echo=0,link={self.board_link}",
+             f"EXEC:'{self.exe} -n -b /dev/null',pty,raw,echo=0"], cwd=self.work, env=env,
+            stderr=open(self.work / "board.err", "ab"))  # noqa: SIM115 (the process keeps it)
+        wait_for(lambda: os.path.exists(self.board_link), 10, "the board's pty")
+
+    def power_off(self) -> None:
+        stop(self.board)
+        self.board = None
+
+    def plug(self) -> None:
+        self.cable = subprocess.Popen(["nice", "-n", "19", "socat", f"{self.board_link},raw,echo=0",
+                                       f"pty,raw,echo=0,link={self.port}"], stderr=subprocess.DEVNULL)
+        wait_for(lambda: os.path.exists(self.port), 10, "the cable's pty")
+
+    def unplug(self) -> None:
+        stop(self.cable)
+        self.cable = None
+
+    def close(self) -> None:
+        self.unplug()
+        self.power_off()
+
+    def firmware_pid(self) -> int:
+        """grbl_sim.exe's pid (socat's child)."""
+        pid = self.board.pid
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+        return int(children[0])
+
+
+def stop(proc, sig=signal.SIGTERM) -> None:
+    if proc is not None and proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def wait_for(pred, seconds: float, what: str, step: float = 0.05) -> float:
+    t0 = time.monotonic()
+    while not pred():
+        if time.monotonic() - t0 > seconds:
+            raise TimeoutError(f"{what} not within {seconds:g} s")
+        time.sleep(step)
+    return time.monotonic() - t0
+
+
+def raw_lines(port: str, lines: list[str], wait_s: float = 0.3) -> str:
+    """Another program on the port: send lines (each waits for its reply), close."""
+    out = ""
+    with serial.Serial(port, 115200, timeout=0.05) as s:
+        s.write(b"\r\n\r\n")
+        time.sleep(wait_s)
+        s.reset_input_buffer()
+        for line in lines:
+            s.write(line.encode() + b"\n")
+            end, got = time.monotonic() + 5, b""
+            while time.monotonic() < end and not (b"ok" in got or b"error" in got):
+                got += s.read(4096)
+            out += got.decode(errors="replace")
+    return out
+
+
+def configure_board(port: str, settings: dict[int, float]) -> None:
+    """Write settings until `$$` shows them all (a fresh EEPROM's first boot restores the defaults
+    meanwhile, and bytes sent during an EEPROM write are lost)."""
+    time.sleep(3.0)  # the first boot: error:7, the `$$` dump, the defaults written
+    for _ in range(5):
+        dump = raw_lines(port, ["$$"], wait_s=1.0)
+        have = dict(re.findall(r"\$(\d+)=([-\d.]+)", dump))
+        missing = [f"${k}={v}" for k, v in settings.items() if float(have.get(str(k), "nan")) != v]
+        if not missing:
+            return
+        for line in missing:
+            raw_lines(port, [line], wait_s=0.2)
+    raise RuntimeError(f"could not write the peer's settings: {missing}")
+
+
+class Daemon:
+    """`eyevla-edge run` in a subprocess; HTTP helpers."""
+
+    def __init__(self, peer: Peer, work: Path, api_port: int):
+        self.peer, self.work, self.api = peer, work, f"http://127.0.0.1:{api_port}"
+        self.api_port, self.proc, self.starts = api_port, None, 0
+
+    def start(self) -> None:
+        self.starts += 1
+        env = {**os.environ, "STATE_DIRECTORY": str(self.work / "state")}
+        log = open(self.work / f"daemon-{self.starts}.log", "wb")  # noqa: SIM115 (the process keeps it)
+        self.proc = subprocess.Popen(
+            ["nice", "-n", "19", sys.executable, "-m", "edge.cli", "run", "--port", self.peer.port,
+             "--camera", "sim:generate?seed=1", "--bundle", "reference", "--listen",
+             f"127.0.0.1:{self.api_port}", "--config", "/dev/null", "--settle-ms", "0", "--threads", "1"],
+            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+
+    def signal(self, sig) -> float:
+        t0 = time.monotonic()
+        stop(self.proc, sig)
+        return time.monotonic() - t0
+
+    def log_text(self) -> str:
+        return (self.work / f"daemon-{self.starts}.log").read_text(errors="replace")
+
+    def get(self, path: str, timeout: float = 5.0) -> tuple[int, dict]:
+        try:
+            with urllib.request.urlopen(self.api + path, timeout=timeout) as r:
+                return r.status, json.loads(r.read())
+        except urllib.error.HTTPError as e:
+            return e.code, json.loads(e.read() or b"{}")
+        except (OSError, ValueError):
+            return 0, {}
+
+    def post(self, path: str, body: dict, timeout: float = 120.0) -> tuple[int, dict]:
+        req = urllib.request.Request(self.api + path, json.dumps(body).encode(), method="POST",
+                                     headers={"Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(req, timeout=timeout) as r:
+                return r.status, json.loads(r.read())
+        except urllib.error.HTTPError as e:
+            return e.code, json.loads(e.read() or b"{}")
+        except (OSError, ValueError):
+            return 0, {}
+
+    def health(self) -> int:
+        return self.get("/healthz", 2.0)[0]
+
+    def wait_health(self, want: int, seconds: float) -> float:
+        return wait_for(lambda: self.health() == want, seconds, f"/healthz {want}")
+
+
+class Monitor(threading.Thread):
+    """Samples /v1/status at 10 Hz: a pose outside the soft limits once ready, or motion while unhomed."""
+
+    def __init__(self, daemon: Daemon):
+        super().__init__(daemon=True)
+        self.d, self.running = daemon, True
+        self.samples = self.outside = self.unhomed_moves = 0
+        self.notes: list[str] = []
+        self._last = None
+
+    def run(self) -> None:
+        while self.running:
+            code, st = self.d.get("/v1/status", 1.0)
+            mount = st.get("mount") if code == 200 else None
+            if mount and mount.get("pose"):
+                self.samples += 1
+                pose, stage = mount["pose"], st.get("stage")
+                homed = all(mount.get("homed", {}).values())
+                settled = stage == "ready" and mount.get("state") != "Home"
+                if settled and homed and any(not lo - 1e-3 <= pose[k] <= hi + 1e-3
+                                             for k, (lo, hi) in LIMITS.items()):
+                    self.outside += 1
+                    self.notes.append(f"outside the limits: {pose}")
+                if (self._last is not None and settled and not homed
+                        and any(abs(pose[k] - self._last[k]) > 1e-3 for k in LIMITS)):
+                    self.unhomed_moves += 1
+                    self.notes.append(f"moved while unhomed: {self._last} -> {pose}")
+                self._last = pose
+            else:
+                self._last = None
+            time.sleep(0.1)
+
+
+def events(d: Daemon) -> list[str]:
+    return [e["event"] for e in d.get("/v1/status")[1].get("link", {}).get("events", [])]
+
+
+def first_start(peer: Peer, d: Daemon, bound_s: float) -> dict:
+    """Start the daemon on a board that needs homing; record /healthz during it."""
+    d.start()
+    t0, seen = time.monotonic(), []
+    while time.monotonic() - t0 < bound_s:
+        code, body = d.get("/healthz", 2.0)
+        seen.append((round(time.monotonic() - t0, 1), code, body.get("reason"), body.get("progress")))
+        if code == 200:
+            break
+        time.sleep(0.5)
+    homing = [s for s in seen if s[2] == "homing"]
+    found = re.search(r"event=homed ms=([\d.]+)", d.log_text())
+    return {"ready_s": seen[-1][0], "homing_s": round(float(found.group(1)) / 1000, 1) if found else None,
+            "first_answer_s": next((s[0] for s in seen if s[1]), None),
+            "homing_503_seen": len(homing), "last_progress": homing[-1][3] if homing else None}
+
+
+def scenario_idle_pull(peer: Peer, d: Daemon) -> dict:
+    peer.unplug()
+    lost_s = d.wait_health(503, 10)
+    time.sleep(2.0)
+    peer.plug()
+    back_s = d.wait_health(200, 90)
+    return {"503_after_s": round(lost_s, 2), "healthy_after_replug_s": round(back_s, 1),
+            "proof_kept": "homing_proof_kept" in events(d)}
+
+
+def scenario_board_hangs(peer: Peer, d: Daemon) -> dict:
+    """The board stops answering with the port still there (SIGSTOP), then runs on (SIGCONT)."""
+    pid = peer.firmware_pid()
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        lost_s = d.wait_health(503, 10)
+        reason = d.get("/healthz")[1].get("reason", "")
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    back_s = d.wait_health(200, 90)
+    return {"503_after_s": round(lost_s, 2), "reason_no_answer": "no answer" in reason,
+            "healthy_after_resume_s": round(back_s, 1),
+            "proof_kept": events(d).count("homing_proof_kept") >= 2}
+
+
+def scenario_power_cycle(peer: Peer, d: Daemon, homing_s: float) -> dict:
+    peer.unplug()
+    lost_s = d.wait_health(503, 10)
+    peer.power_off()
+    peer.power_on()
+    peer.plug()
+    back_s = d.wait_health(200, homing_s + 120)
+    ev = events(d)
+    # the simulator runs slower on a loaded host (its clock slips): judge by this cycle's own time too
+    cycles = re.findall(r"event=homed ms=([\d.]+)", d.log_text())
+    this_cycle = float(cycles[-1]) / 1000 if cycles else homing_s
+    return {"503_after_s": round(lost_s, 2), "healthy_homed_after_s": round(back_s, 1),
+            "this_homing_s": round(this_cycle, 1), "beyond_homing_s": round(back_s - this_cycle, 1),
+            "within_own_cycle_plus_10_s": back_s <= this_cycle + 10,
+            "within_start_up_cycle_plus_10_s": back_s <= homing_s + 10,
+            "rehomed": "homed" in ev and ev.index("homed") > ev.index("mount_reconnected")}
+
+
+def scenario_start_while_moving(peer: Peer, d: Daemon) -> dict:
+    d.signal(signal.SIGTERM)
+    raw_lines(peer.port, ["G53 G0 X-100"])  # another program: a 100-degree pan, then it closes the port
+    t0 = time.monotonic()
+    d.start()
+    up_s = d.wait_health(200, 180)
+    waited = "waited_for_board" in d.log_text()
+    return {"daemon_ready_after_s": round(time.monotonic() - t0, 1), "said_it_waited": waited,
+            "wait_s": round(up_s, 1), "start_failed": "start_failed" in d.log_text()}
+
+
+def scenario_backoff_jog(peer: Peer, d: Daemon) -> dict:
+    """A killed process's back-off jog still runs with $20=0 and its journal says to restore $20=1."""
+    d.signal(signal.SIGTERM)
+    journal = d.work / "state" / "grbl-motion.json"
+    raw_lines(peer.port, ["$20=0", "$J=G53 X-60 F300"])  # 60 units at 300/min: ~12 s of jog
+    data = json.loads(journal.read_text()) if journal.exists() else {}
+    for entry in data.values() if isinstance(data, dict) else ():
+        if isinstance(entry, dict):
+            entry["restore"] = {"20": 1.0}
+    if data:
+        journal.write_text(json.dumps(data))
+    d.start()
+    up_s = d.wait_health(200, 180)
+    d.signal(signal.SIGTERM)
+    settings = raw_lines(peer.port, ["$$"])
+    restored = "$20=1" in settings
+    d.start()
+    d.wait_health(200, 180)
+    return {"journal_had_entry": bool(data), "ready_after_s": round(up_s, 1), "$20_restored": restored}
+
+
+def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, homing_s: float) -> dict:
+    counts = {k: 0 for k in ("looks", "looks_ok", "moves", "moves_ok", "cable", "reset", "sigkill", "sigterm",
+                             "recoveries", "late_recoveries", "failed_recoveries")}
+    worst = 0.0
+    mon = Monitor(d)
+    mon.start()
+    try:
+        for _ in range(n):
+            for _ in range(2):
+                counts["looks"] += 1
+                code, _ = d.post("/v1/look", {"instruction": "Look at the red cup."})
+                counts["looks_ok"] += code == 200
+            counts["moves"] += 1
+            target = {"pan_deg": rng.uniform(-150, 150), "tilt_deg": rng.uniform(-40, 40)}
+            code, _ = d.post("/v1/move", target)
+            counts["moves_ok"] += code == 200
+            fault = rng.choice(["cable", "reset", "sigkill", "sigterm"])
+            counts[fault] += 1
+            bound = homing_s + 10
+            if fault == "cable":
+                peer.unplug()
+                time.sleep(rng.uniform(0.5, 3.0))
+                peer.plug()
+            elif fault == "reset":
+                peer.unplug()
+                peer.power_off()
+                peer.power_on()
+                peer.plug()
+            else:
+                far = {"pan_deg": rng.choice([-160, 160])}
+                mover = threading.Thread(target=d.post, args=("/v1/move", far))
+                mover.start()
+                time.sleep(rng.uniform(0.3, 1.5))
+                d.signal(signal.SIGKILL if fault == "sigkill" else signal.SIGTERM)
+                mover.join()
+                d.start()
+                bound += 60  # a new process: bundle check and warm-up, and a move a SIGKILL left running
+            try:
+                took = d.wait_health(200, bound + 60)
+            except TimeoutError:
+                counts["failed_recoveries"] += 1
+                continue
+            counts["recoveries"] += 1
+            counts["late_recoveries"] += took > bound
+            worst = max(worst, took)
+    finally:
+        mon.running = False
+        mon.join()
+    return {**counts, "worst_recovery_s": round(worst, 1), "status_samples": mon.samples,
+            "outside_limits": mon.outside, "moves_while_unhomed": mon.unhomed_moves, "notes": mon.notes[:5]}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--exe", default=os.environ.get("GRBL_PEER_EXE", DEFAULT_EXE))
+    ap.add_argument("--soak", type=int, default=0, help="faults to inject after the scenarios")
+    ap.add_argument("--fast-rates", action="store_true", help="faster $110-$122, $24, $25 than the factory's")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--skip-scenarios", action="store_true")
+    args = ap.parse_args()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # clean up the peer and the daemon
+    if not os.access(args.exe, os.X_OK) or shutil.which("socat") is None:
+        print(f"skipped: needs socat and the peer built at {args.exe} (../shared/peers/grbl/build.sh)")
+        return 2
+    work = Path(tempfile.mkdtemp(prefix="grbl-peer-link-"))
+    (work / "state").mkdir()
+    peer = Peer(args.exe, work)
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        api_port = s.getsockname()[1]
+    d = Daemon(peer, work, api_port)
+    try:
+        peer.power_on()
+        peer.plug()
+        settings = {**PEER_SETTINGS, **(FAST_RATES if args.fast_rates else {})}
+        configure_board(peer.port, settings)
+        peer.unplug()
+        peer.power_off()  # power-up with $22=1: the alarm lock, as a board that must home
+        peer.power_on()
+        peer.plug()
+        start = first_start(peer, d, 240)
+        homing_s = start["homing_s"] or start["ready_s"]  # the cycle and the move to home_pose
+        print(f"start-up homing: {start}")
+        if not args.skip_scenarios:
+            print(f"idle cable pull: {scenario_idle_pull(peer, d)}")
+            print(f"board stops answering: {scenario_board_hangs(peer, d)}")
+            print(f"power cycle: {scenario_power_cycle(peer, d, homing_s)}")
+            print(f"start while another program's move runs: {scenario_start_while_moving(peer, d)}")
+            print(f"start while a killed process's back-off jog runs: {scenario_backoff_jog(peer, d)}")
+        if args.soak:
+            print(f"soak ({args.soak} faults, seed {args.seed}): "
+                  f"{soak(peer, d, args.soak, random.Random(args.seed), homing_s)}")
+    finally:
+        d.signal(signal.SIGTERM)
+        peer.close()
+        print(f"logs in {work}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
