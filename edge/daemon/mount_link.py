@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import collections
 import os
-import threading
 import time
 from typing import Any
 
@@ -36,7 +35,6 @@ class MountLink:
 
     def _init_link(self) -> None:
         self.events: collections.deque[dict[str, Any]] = collections.deque(maxlen=EVENTS_KEPT)
-        self._link_lock = threading.Lock()
         self._backoff = Backoff()
         self._next_attempt = 0.0
         self._reconnect_attempts = 0
@@ -140,7 +138,7 @@ class MountLink:
                             why="the board carries this bridge's homing marker: it was not reset")
         elif self.config.home_on_start != "never":
             self._rehome(mount)
-        self.set_stage("ready")
+        self.set_stage("ready" if self._mount is mount else "lost")  # lost again while re-homing
 
     def _rehome(self, mount: Mount) -> None:
         self.set_stage("rehoming", float(mount.homing_deadline()))
