@@ -319,10 +319,15 @@ def scenario_backoff_jog(peer: Peer, d: Daemon) -> dict:
     return {"journal_had_entry": bool(data), "ready_after_s": round(up_s, 1), "$20_restored": restored}
 
 
-def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, homing_s: float) -> dict:
+def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float) -> dict:
+    """`n` random faults between looks and moves; after each, the daemon must notice (cable, reset:
+    /healthz 503 within 2 s) and be healthy again within its bound: cable 10 s; reset this re-homing's
+    own time + 10 s; SIGKILL/SIGTERM the first start-up's time + 10 s (a new process, no homing when the
+    proof holds)."""
     counts = {k: 0 for k in ("looks", "looks_ok", "moves", "moves_ok", "cable", "reset", "sigkill", "sigterm",
-                             "recoveries", "late_recoveries", "failed_recoveries")}
-    worst = 0.0
+                             "noticed_within_2_s", "recoveries", "late_recoveries", "failed_recoveries")}
+    worst: dict[str, float] = {}
+    worst_notice = 0.0
     mon = Monitor(d)
     mon.start()
     try:
@@ -337,15 +342,19 @@ def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, homing_s: float) -> 
             counts["moves_ok"] += code == 200
             fault = rng.choice(["cable", "reset", "sigkill", "sigterm"])
             counts[fault] += 1
-            bound = homing_s + 10
-            if fault == "cable":
+            if fault in ("cable", "reset"):
                 peer.unplug()
-                time.sleep(rng.uniform(0.5, 3.0))
-                peer.plug()
-            elif fault == "reset":
-                peer.unplug()
-                peer.power_off()
-                peer.power_on()
+                try:
+                    noticed = d.wait_health(503, 10)
+                    worst_notice = max(worst_notice, noticed)
+                    counts["noticed_within_2_s"] += noticed <= 2.0
+                except TimeoutError:
+                    pass
+                if fault == "cable":
+                    time.sleep(rng.uniform(0.5, 3.0))
+                else:
+                    peer.power_off()
+                    peer.power_on()
                 peer.plug()
             else:
                 far = {"pan_deg": rng.choice([-160, 160])}
@@ -355,20 +364,25 @@ def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, homing_s: float) -> 
                 d.signal(signal.SIGKILL if fault == "sigkill" else signal.SIGTERM)
                 mover.join()
                 d.start()
-                bound += 60  # a new process: bundle check and warm-up, and a move a SIGKILL left running
             try:
-                took = d.wait_health(200, bound + 60)
+                took = d.wait_health(200, ready_s + 180)
             except TimeoutError:
                 counts["failed_recoveries"] += 1
                 continue
+            if fault == "reset":
+                cycles = re.findall(r"event=homed ms=([\d.]+)", d.log_text())
+                bound = (float(cycles[-1]) / 1000 if cycles else ready_s) + 10
+            else:
+                bound = 10.0 if fault == "cable" else ready_s + 10
             counts["recoveries"] += 1
             counts["late_recoveries"] += took > bound
-            worst = max(worst, took)
+            worst[fault] = round(max(worst.get(fault, 0.0), took), 1)
     finally:
         mon.running = False
         mon.join()
-    return {**counts, "worst_recovery_s": round(worst, 1), "status_samples": mon.samples,
-            "outside_limits": mon.outside, "moves_while_unhomed": mon.unhomed_moves, "notes": mon.notes[:5]}
+    return {**counts, "worst_notice_s": round(worst_notice, 2), "worst_recovery_s": worst,
+            "status_samples": mon.samples, "outside_limits": mon.outside,
+            "moves_while_unhomed": mon.unhomed_moves, "notes": mon.notes[:5]}
 
 
 def main() -> int:
@@ -411,7 +425,7 @@ def main() -> int:
             print(f"start while a killed process's back-off jog runs: {scenario_backoff_jog(peer, d)}")
         if args.soak:
             print(f"soak ({args.soak} faults, seed {args.seed}): "
-                  f"{soak(peer, d, args.soak, random.Random(args.seed), homing_s)}")
+                  f"{soak(peer, d, args.soak, random.Random(args.seed), start['ready_s'])}")
     finally:
         d.signal(signal.SIGTERM)
         peer.close()
