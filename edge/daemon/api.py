@@ -2,12 +2,12 @@
 
     POST /v1/look        {instruction, execute=true, start_pose, action_source, max_looks=1, deadline_s}
     GET  /v1/frame.jpg   the latest camera frame; ?id=N one of the recent before/after frames
-    GET  /v1/status      mount state, pose, limits, queue
+    GET  /v1/status      mount state, pose, limits, queue, stage, link events
     POST /v1/home        {axes: ["pan", ...]}  (reopens a lost link first)
     POST /v1/move        {pan_deg, tilt_deg, zoom_units, relative=false, clamp=false}
     POST /v1/stop        stop now; aborts the current request
     POST /v1/label       {look_id, box: [x1, y1, x2, y2] | null, verdict}  a recorded look's label
-    GET  /healthz        200 while the service loop runs (no token needed)
+    GET  /healthz        200 while the loop runs, the mount is connected and not homing (no token needed)
     GET  /metrics        Prometheus text (no token needed)
 
 It listens on 127.0.0.1:8765 by default or on a Unix socket (`unix:/run/eyevla/api.sock`); the config
