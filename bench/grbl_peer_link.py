@@ -392,6 +392,8 @@ def main() -> int:
     ap.add_argument("--fast-rates", action="store_true", help="faster $110-$122, $24, $25 than the factory's")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-scenarios", action="store_true")
+    ap.add_argument("--only", nargs="+", choices=["pull", "hang", "power", "moving", "jog"],
+                    help="run these scenarios only")
     args = ap.parse_args()
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # clean up the peer and the daemon
     if not os.access(args.exe, os.X_OK) or shutil.which("socat") is None:
@@ -416,13 +418,19 @@ def main() -> int:
         peer.plug()
         start = first_start(peer, d, 240)
         homing_s = start["homing_s"] or start["ready_s"]  # the cycle and the move to home_pose
-        print(f"start-up homing: {start}")
-        if not args.skip_scenarios:
-            print(f"idle cable pull: {scenario_idle_pull(peer, d)}")
-            print(f"board stops answering: {scenario_board_hangs(peer, d)}")
-            print(f"power cycle: {scenario_power_cycle(peer, d, homing_s)}")
-            print(f"start while another program's move runs: {scenario_start_while_moving(peer, d)}")
-            print(f"start while a killed process's back-off jog runs: {scenario_backoff_jog(peer, d)}")
+        print(f"start-up homing: {start}", flush=True)
+        scenarios = {
+            "pull": ("idle cable pull", lambda: scenario_idle_pull(peer, d)),
+            "hang": ("board stops answering", lambda: scenario_board_hangs(peer, d)),
+            "power": ("power cycle", lambda: scenario_power_cycle(peer, d, homing_s)),
+            "moving": ("start while another program's move runs",
+                       lambda: scenario_start_while_moving(peer, d)),
+            "jog": ("start while a killed process's back-off jog runs",
+                    lambda: scenario_backoff_jog(peer, d)),
+        }
+        for name in [] if args.skip_scenarios else (args.only or list(scenarios)):
+            title, run = scenarios[name]
+            print(f"{title}: {run()}", flush=True)
         if args.soak:
             print(f"soak ({args.soak} faults, seed {args.seed}): "
                   f"{soak(peer, d, args.soak, random.Random(args.seed), start['ready_s'])}")

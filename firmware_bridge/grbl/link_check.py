@@ -20,6 +20,7 @@ from firmware_bridge.grbl.protocol import RT_STATUS, LineKind
 # No byte for this long, with polls going out, is a dead link. Grbl answers `?` within a few ms; this
 # leaves room for a loaded host and still reports within 2 s at the watchdog's rate.
 DEAD_AFTER_S = 1.5
+MIN_WAIT_S = 0.2  # the shortest wait for an answer to one `?` (Grbl's comes within milliseconds)
 
 
 class GrblLinkCheck:
@@ -40,7 +41,9 @@ class GrblLinkCheck:
         try:
             sent = time.monotonic()
             self._write(RT_STATUS)
-            deadline = sent + timeout_s
+            # wait no longer than the silence bound (but long enough for an answer): a dead link is then
+            # reported DEAD_AFTER_S after its last byte, not a whole probe later
+            deadline = min(sent + timeout_s, max(sent + MIN_WAIT_S, self._link.last_rx + DEAD_AFTER_S))
             while time.monotonic() < deadline:
                 if self._pump_one(deadline) is LineKind.STATUS:
                     return None
