@@ -348,9 +348,10 @@ class GrblMount(GrblLinkCheck, BusyWait, SwitchProbe, SwitchRelease, HomingProof
         letters = "" if len(axes) == len(AXES) else "".join(self.axes[a].letter for a in axes)
         line = f"$H{letters}"
         with self._io:
+            # `$H` and `$N=` need Idle (error:8); outside the cycle's `try`: its timeout resets the board
+            self._wait_while_moving("before homing")
             self._homing_active = True
             try:
-                self._wait_while_moving("before homing")  # `$H` and `$N=` need Idle (error:8)
                 self._clear_stray_hold("before homing")  # a held Grbl never starts the cycle
                 self._home_line(line, axes, timeout)  # backs an axis off a switch on ALARM:8
             except FirmwareError as exc:
