@@ -256,7 +256,7 @@ def scenario_idle_pull(peer: Peer, d: Daemon) -> dict:
 
 def scenario_board_hangs(peer: Peer, d: Daemon) -> dict:
     """The board stops answering with the port still there (SIGSTOP), then runs on (SIGCONT)."""
-    pid = peer.firmware_pid()
+    pid, kept_before = peer.firmware_pid(), events(d).count("homing_proof_kept")
     os.kill(pid, signal.SIGSTOP)
     try:
         lost_s = d.wait_health(503, 10)
@@ -266,7 +266,7 @@ def scenario_board_hangs(peer: Peer, d: Daemon) -> dict:
     back_s = d.wait_health(200, 90)
     return {"503_after_s": round(lost_s, 2), "reason_no_answer": "no answer" in reason,
             "healthy_after_resume_s": round(back_s, 1),
-            "proof_kept": events(d).count("homing_proof_kept") >= 2}
+            "proof_kept": events(d).count("homing_proof_kept") > kept_before}
 
 
 def scenario_power_cycle(peer: Peer, d: Daemon, homing_s: float) -> dict:
