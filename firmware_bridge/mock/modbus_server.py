@@ -212,8 +212,10 @@ class DriveSimulator:
         return devices
 
     # ---- serving -------------------------------------------------------------------------------------
-    def start(self, transport: str = "rtu") -> str:
-        """Start serving ("rtu": on a pty; "tcp": on 127.0.0.1, ephemeral port); returns the URL."""
+    def start(self, transport: str = "rtu", port: int = 0) -> str:
+        """Start serving ("rtu": on a pty; "tcp": on 127.0.0.1, `port` or an ephemeral one); returns the
+        URL. After `stop()` it may start again: the drives keep their state (a server restart, not a
+        power cycle)."""
         if transport not in ("rtu", "tcp"):
             raise ValueError(f"transport must be 'rtu' or 'tcp', got {transport!r}")
         if self._thread is not None:
@@ -227,7 +229,7 @@ class DriveSimulator:
             loop = asyncio.new_event_loop()
             self._loop = loop
             try:
-                loop.run_until_complete(self._serve(transport, ready))
+                loop.run_until_complete(self._serve(transport, ready, port))
             except BaseException as exc:  # reported to start() below
                 failure.append(exc)
                 ready.set()
@@ -241,11 +243,12 @@ class DriveSimulator:
             raise RuntimeError(f"Modbus simulator did not start: {failure[0] if failure else 'timed out'}")
         return self.url
 
-    async def _serve(self, transport: str, ready: threading.Event) -> None:
+    async def _serve(self, transport: str, ready: threading.Event, port: int = 0) -> None:
         from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 
         if transport == "tcp":
-            server = ModbusTcpServer(self._devices(), address=("127.0.0.1", 0), ignore_missing_devices=True)
+            server = ModbusTcpServer(self._devices(), address=("127.0.0.1", port),
+                                     ignore_missing_devices=True)
             await server.serve_forever(background=True)
             host, port = server.transport.sockets[0].getsockname()[:2]
             self.url = f"tcp://{host}:{port}"

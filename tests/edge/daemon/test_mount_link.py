@@ -187,3 +187,36 @@ def test_healthz_answers_homing_during_start_up_homing(tmp_path):
             assert client.call("GET", "/healthz")["ok"] is True
         finally:
             daemon.stop()
+
+
+def test_a_modbus_server_stopped_and_restarted_is_reconnected_with_the_drives_still_homed():
+    from firmware_bridge import open_mount
+    from firmware_bridge.connect import _fast
+    from firmware_bridge.mock.modbus_server import DriveSimulator
+    from firmware_bridge.modbus.profile import load_profile, merge_axes
+
+    profile = load_profile(None)
+    sim = DriveSimulator(profile, {a: _fast(d) for a, d in merge_axes(profile, {}).items()})
+    url = sim.start("tcp")
+    config = EdgeConfig(port=url, bridge="modbus", listen="127.0.0.1:0", settle_ms=0, deadline_s=10,
+                        park=False)
+    svc = Service(config, lambda: open_mount(url, bridge="modbus", timeout_s=0.5, retries=0),
+                  lambda: np.zeros((8, 8, 3), np.uint8), runtime=None)
+    svc.start(home="auto", warm=False)
+    try:
+        assert svc.health()["ok"] and all(svc.mount.homed.values())
+        sim.stop()
+        end = time.monotonic() + 10
+        while svc.health()["mount_connected"] and time.monotonic() < end:
+            time.sleep(0.05)
+        assert not svc.health()["ok"] and "lost the link" in svc.health()["reason"]
+        sim.start("tcp", port=int(url.rsplit(":", 1)[1]))  # the same address again
+        end = time.monotonic() + 20
+        while not svc.health()["ok"] and time.monotonic() < end:
+            time.sleep(0.05)
+        assert svc.health()["ok"] and all(svc.mount.homed.values())
+        events = [e["event"] for e in svc.link_status()["events"]]
+        assert "mount_reconnected" in events and "homing_proof_kept" in events
+    finally:
+        svc.shutdown()
+        sim.stop()
