@@ -56,6 +56,7 @@ LAYERS: dict[str, set[str]] = {
     # presets are built on the Mount interface (above it); their file is written like the Grbl state files
     "firmware_bridge.presets": FW_BASE | {"firmware_bridge.grbl.state_file"},
     "firmware_bridge.onvif": FW_BASE,
+    "firmware_bridge.watchdog": FW_BASE,  # above the interface, beside the backends: it watches any Mount
     "firmware_bridge.grbl": FW_BASE | {"firmware_bridge.ports"},
     "firmware_bridge.modbus": FW_BASE | {"firmware_bridge.ports"},
     "firmware_bridge.mock": FW_BASE | {"firmware_bridge.grbl.protocol", "firmware_bridge.modbus.profile"},

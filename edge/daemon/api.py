@@ -2,7 +2,7 @@
 
     POST /v1/look        {instruction, execute=true, start_pose, action_source, max_looks=1, deadline_s}
     GET  /v1/frame.jpg   the latest camera frame; ?id=N one of the recent before/after frames
-    GET  /v1/status      mount state, pose, limits, queue
+    GET  /v1/status      mount state, pose, limits, queue, stage, link events
     POST /v1/home        {axes: ["pan", ...]}  (reopens a lost link first)
     POST /v1/move        {pan_deg, tilt_deg, zoom_units, relative=false, clamp=false}
     POST /v1/stop        stop now; aborts the current request (and ends a continuous move)
@@ -11,7 +11,7 @@
     GET  /v1/presets     the saved poses; POST /v1/presets {name} saves the current pose
     POST /v1/presets/NAME/goto   move there (clamped to today's soft limits); DELETE /v1/presets/NAME
     POST /v1/label       {look_id, box: [x1, y1, x2, y2] | null, verdict}  a recorded look's label
-    GET  /healthz        200 while the service loop runs (no token needed)
+    GET  /healthz        200 while the loop runs, the mount is connected and not homing (no token needed)
     GET  /metrics        Prometheus text (no token needed)
 
 It listens on 127.0.0.1:8765 by default or on a Unix socket (`unix:/run/eyevla/api.sock`); the config
@@ -164,17 +164,10 @@ class Api:
         return recorder.label(body.get("look_id"), body.get("box"), body.get("verdict"))
 
     def _health(self) -> tuple[int, str, bytes, dict[str, str]]:
-        """200 only while the service loop runs AND the mount is connected; `loop_ok` tells a liveness
-        probe whether restarting the daemon would help (it would not for an unplugged mount)."""
-        loop_ok, reason = self.service.healthy()
-        connected = self.service.mount is not None
-        if loop_ok and not connected:
-            reason = f"the mount is disconnected ({getattr(self.service, '_mount_lost', None) or 'lost'})"
-        body: dict[str, Any] = {"ok": loop_ok and connected, "loop_ok": loop_ok, "mount_connected": connected,
-                                "reason": reason}
-        if not body["ok"]:
-            body["fix"] = ("reconnect the mount, then POST /v1/home" if loop_ok
-                           else "restart the daemon (systemctl restart eyevla-edge); see its log")
+        """200 only while the service loop runs, the mount is connected and no homing runs (503 with
+        `reason` "homing" and `progress` during one); `loop_ok` tells a liveness probe whether
+        restarting the daemon would help (it would not for an unplugged mount). See `Service.health`."""
+        body = self.service.health()
         return _json(200 if body["ok"] else 503, body)
 
     def _frame(self, query: dict[str, list[str]]) -> tuple[int, str, bytes, dict[str, str]]:
