@@ -95,7 +95,9 @@ def test_the_checkpoint_rebuilds_into_the_shipped_weights_and_exports_exactly(tm
     size = parse_image_size(f"{manifest['image']['width']}x{manifest['image']['height']}")
     out = tmp_path / "rebuilt"
     # in the format the shipping rule picked (scripts/ship-reference-model, export/format_choice.py)
-    build_bundle_streamed(CHECKPOINT, out, weights=manifest["quantization"]["weight_format"], image_size=size)
+    vision = "fp32" if manifest["quantization"]["vision"] == "fp32" else "int8"
+    build_bundle_streamed(CHECKPOINT, out, weights=manifest["quantization"]["weight_format"], vision=vision,
+                          image_size=size)
     shipped = manifest["files"]
     rebuilt = json.loads((out / "manifest.json").read_text())["files"]
     weights = [n for n in shipped if n.endswith((".onnx.data", ".npy")) and n != "vision.onnx.data"]
