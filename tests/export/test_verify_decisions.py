@@ -137,8 +137,10 @@ def test_a_prompt_is_decided_clearly_unless_a_near_tie_could_move_the_decision_p
     grammar = v.make_grammar(Bundle.load(resolve_bundle("reference"), verify_hashes=False))
     stats = v.DecisionStats()
     answer, at, steps = _walk(grammar, np.random.default_rng(3))
-    decision = v._parse_or_none(grammar, answer)
-    assert v._is_decision(decision) and len(at) > 5
+    decision = v.parse_or_none(grammar, answer)
+    from export.verify_judge import _is_decision
+
+    assert _is_decision(decision) and len(at) > 5
 
     def logits(tie_at: set[int], runner_up: dict[int, int] | None = None):
         out = []
@@ -157,7 +159,7 @@ def test_a_prompt_is_decided_clearly_unless_a_near_tie_could_move_the_decision_p
     small = None
     for k, (j, allowed) in enumerate(zip(at, steps, strict=True)):
         for i, token in enumerate(allowed):
-            other = v._parse_or_none(grammar, [*answer[:j], int(token), *answer[j + 1:]])
+            other = v.parse_or_none(grammar, [*answer[:j], int(token), *answer[j + 1:]])
             if token != answer[j] and v.DecisionDelta.between(decision, other, True).agrees(0.9, 0.2, 5):
                 small = (k, i)
                 break
