@@ -49,7 +49,7 @@ def test_look_client_and_its_errors(tmp_path, tiny_bundle_int8):
         assert result.exit_code == 1 and "bearer token" in result.output
         assert "Traceback" not in result.output
         result = runner.invoke(main, ["look", "   ", "--api", address, "--token", "t0k"])
-        assert result.exit_code == 1 and "instruction" in result.output
+        assert result.exit_code == 2 and "INSTRUCTION is empty" in result.output  # a usage error, not sent
     finally:
         daemon.stop()
     result = CliRunner().invoke(main, ["look", "Find the cup.", "--api", address])

@@ -51,7 +51,8 @@ def sim_daemon(tiny_bundle_int8):
 
 
 def test_debug_faults_on_the_simulator(sim_daemon):
-    d, client = sim_daemon(debug_faults=True, start_pose="home")
+    # reconnect off: `home` reopens the lost mount (with it on, the daemon would race it to the reopen)
+    d, client = sim_daemon(debug_faults=True, start_pose="home", reconnect=False)
     assert client.look("Find the cup.")["executed"]
     client.call("POST", "/v1/debug/fault", {"fault": "alarm"})
     status, _, body = client.request("POST", "/v1/look", body={"instruction": "Find the cup."})
