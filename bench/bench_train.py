@@ -17,14 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import statistics
 import tempfile
 from pathlib import Path
 
+from edge.inference.cpu import detect
 from export.train import TrainConfig, train
-from export.train.precision import cpu_flags
 
 # (precision, data_workers, threads): the last run's configuration first, then each lever and their sums.
 CONFIGS = (("fp32", 0, 1), ("fp32", 1, 1), ("bf16", 0, 1), ("bf16", 1, 1), ("fp32", 0, 2), ("bf16", 0, 2),
@@ -34,13 +33,7 @@ RECIPE = dict(aux="dense", aux_layer=1, digit_weight=6.0, action_weight=4.0, rel
 
 
 def cpu_line() -> str:
-    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                  if line.startswith("model name")), platform.processor() or "unknown CPU")
-    flags = cpu_flags()
-    shown = [f for f in ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8")
-             if f in flags]
-
-    return f"{model}, {os.cpu_count()} logical CPUs, flags: {' '.join(shown) or 'none of avx2/avx512/amx'}"
+    return f"{detect().summary()}, {os.cpu_count()} logical CPUs"
 
 
 def run_one(state: Path, precision: str, workers: int, threads: int, steps: int, skip: int) -> dict:

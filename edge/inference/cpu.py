@@ -21,6 +21,8 @@ from typing import Any
 
 # /proc/cpuinfo flag -> what it gives onnxruntime's kernels
 INT8_DOT_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8")
+# ... and which give native bf16 arithmetic (training's autocast, export.train.precision)
+BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 
 
 @dataclass(frozen=True)
@@ -43,7 +45,7 @@ class CpuIsa:
 
     @property
     def bf16(self) -> bool:
-        return any(f in self.flags for f in ("avx512_bf16", "amx_bf16"))
+        return any(f in self.flags for f in BF16_FLAGS)
 
     def summary(self) -> str:
         """One line: model, machine and the flags that matter, e.g. 'AMD EPYC (x86_64): avx2 fma'."""

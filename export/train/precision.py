@@ -12,24 +12,10 @@ thread: see `bench/bench_train.py`.
 from __future__ import annotations
 
 import contextlib
-from pathlib import Path
+
+from edge.inference.cpu import BF16_FLAGS, detect
 
 PRECISIONS = ("auto", "fp32", "bf16")
-BF16_FLAGS = ("avx512_bf16", "amx_bf16")
-
-
-def cpu_flags(cpuinfo: str | None = None) -> set[str]:
-    """The first CPU's flags from /proc/cpuinfo (or `cpuinfo`'s text); empty where there is none."""
-    if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace")
-        except OSError:
-            return set()
-    for line in cpuinfo.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() in ("flags", "Features"):  # x86, Arm
-            return set(value.split())
-    return set()
 
 
 def resolve_precision(requested: str, device: str, flags: set[str] | None = None) -> tuple[str, str]:
@@ -43,7 +29,7 @@ def resolve_precision(requested: str, device: str, flags: set[str] | None = None
 
         native = torch.cuda.is_bf16_supported()
         return ("bf16", "the GPU computes bf16") if native else ("fp32", "the GPU has no bf16")
-    flags = cpu_flags() if flags is None else flags
+    flags = detect().flags if flags is None else flags
     native = [f for f in BF16_FLAGS if f in flags]
     if requested == "auto":
         if native:

@@ -130,10 +130,3 @@ def test_auto_precision_is_read_off_the_cpus_flags(flags, device, want):
         resolve_precision("fp16", device, flags)
 
 
-def test_cpu_flags_reads_x86_and_arm_cpuinfo():
-    from export.train.precision import cpu_flags
-
-    assert cpu_flags("processor\t: 0\nflags\t\t: fpu avx2 avx512_bf16\n\nflags : other\n") == {
-        "fpu", "avx2", "avx512_bf16"}
-    assert cpu_flags("processor : 0\nFeatures : fp asimd bf16\n") == {"fp", "asimd", "bf16"}
-    assert cpu_flags("nothing here") == set()

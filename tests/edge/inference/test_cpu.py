@@ -34,6 +34,15 @@ def test_detect_reads_model_and_flags(isa):
     assert cpu.detect("/nonexistent").flags == frozenset()
 
 
+def test_detect_takes_the_first_cpus_flags_and_arms_features(isa):
+    """Training's `--precision auto` decides bf16 on these flags (export.train.precision)."""
+    two = isa("processor\t: 0\nflags\t\t: fpu avx2 avx512_bf16\n\nprocessor\t: 1\nflags : other\n")
+    assert two.flags == {"fpu", "avx2", "avx512_bf16"} and two.bf16
+    arm = isa("processor : 0\nFeatures : fp asimd bf16\n")
+    assert arm.flags == {"fp", "asimd", "bf16"} and not arm.bf16  # Arm's bf16 is not autocast's fast path
+    assert not isa(AVX2_ONLY).bf16 and not isa("nothing here").flags
+
+
 def _manifest(decoder) -> dict:
     return {"quantization": {"mode": "int8", "weight_format": "int8", "decoder": decoder}}
 
