@@ -30,11 +30,14 @@ DEMO_INSTRUCTIONS = ("What is the brand of the {label}?", "Zoom in on the {label
 @click.option("--seed", type=int, default=1, show_default=True,
               help="Generated scene (of the reference model's camera and scene flavour).")
 @click.option("-n", "--n", "n_looks", type=int, default=3, show_default=True, help="Instructions to send.")
+@click.option("--max-looks", type=click.IntRange(0, 10), default=0, show_default=True,
+              help="Looks per instruction (the closed loop); 0: the daemon's default, which on the reference "
+                   "model is the count its measured figures pick (edge/reference_eval.json).")
 @action_source_option(EVAL_SOURCES, default="model",
                       help="Action from the model, from its box by the geometry, both compared (check: "
                            "both printed and drawn), or oracle: the TRUE box through the geometry, no "
                            "model (the mount, camera and scoring end to end).")
-def demo(bundle: str, out: str, seed: int, n_looks: int, action_source: str) -> None:
+def demo(bundle: str, out: str, seed: int, n_looks: int, max_looks: int, action_source: str) -> None:
     """With nothing connected: mock firmware + virtual camera + reference model, a few looks via the API."""
     from edge.daemon.api import ApiClient
     from edge.daemon.config import load_config
@@ -64,7 +67,7 @@ def demo(bundle: str, out: str, seed: int, n_looks: int, action_source: str) -> 
     config = load_config(None, {
         "port": "sim://?fast=1", "camera": camera_spec, "bundle": bundle, "listen": "127.0.0.1:0",
         "start_pose": "home", "settle_ms": 0.0, "action_source": "model" if oracle else action_source,
-        "park": True, "threads": 1,
+        "park": True, "threads": 1, "max_looks": max_looks,
     }, default_path=Path("/nonexistent"))
     t0 = time.monotonic()
     target: list[str] = []  # the label of the look in progress, for the oracle's truth box
@@ -73,8 +76,9 @@ def demo(bundle: str, out: str, seed: int, n_looks: int, action_source: str) -> 
         runtime = _oracle_runtime(config, lambda: target)
         say("oracle: each look acts on the target's TRUE box (from the generated scene) through the camera "
             "geometry; no model runs. It checks the mount, the camera, the geometry and the scoring.")
-    expectation = _expectation(n_looks, is_reference, oracle)
     daemon = assemble(config, runtime=runtime)
+    looks_each = daemon.service.max_looks_default
+    expectation = _expectation(n_looks, is_reference, oracle, looks_each)
     if oracle:
         runtime.camera = daemon.camera
     say(f"daemon ready on {daemon.server.address} in {time.monotonic() - t0:.1f} s "
@@ -85,6 +89,8 @@ def demo(bundle: str, out: str, seed: int, n_looks: int, action_source: str) -> 
     camera = daemon.camera
     labels = _visible_labels(camera)
     verdicts = []
+    say(f"each instruction: up to {looks_each} look{'s' if looks_each > 1 else ''} "
+        f"({daemon.service.max_looks_why})")
     say(expectation.before)
     try:
         for i in range(n_looks):
@@ -160,20 +166,22 @@ def _oracle_runtime(config: Any, label: Any) -> _OracleRuntime:
 class _Expectation:
     """What the looks should give, said before them, and the count set against it after."""
 
-    def __init__(self, before: str, rate: float | None, measured: bool = True):
-        self.before, self.rate, self.measured = before, rate, measured
+    def __init__(self, before: str, rate: float | None, measured: bool = True, name: str = "CR@1"):
+        self.before, self.rate, self.measured, self.name = before, rate, measured, name
 
     def after(self, met: int, looks: int) -> str:
         if self.rate is None or not looks:
             return ""
         if not self.measured:
             return f" (expected {self.rate * looks:.0f} of {looks})"
-        return f" (expected about {self.rate * looks:.1f} of {looks} at the measured CR@1 {self.rate:.1%})"
+        return (f" (expected about {self.rate * looks:.1f} of {looks} at the measured {self.name} "
+                f"{self.rate:.1%})")
 
 
-def _expectation(n_looks: int, is_reference: bool, oracle: bool) -> _Expectation:
-    """The line printed before the looks: the model's measured held-out accuracy and what to expect,
-    read from `edge/reference_eval.json` (written when the model is shipped), never typed here."""
+def _expectation(n_looks: int, is_reference: bool, oracle: bool, max_looks: int = 1) -> _Expectation:
+    """The line printed before the looks: the model's measured held-out accuracy and what to expect
+    at `max_looks` looks per instruction, read from `edge/reference_eval.json` (written when the model
+    is shipped), never typed here."""
     from edge.inference.reference import load_reference_eval
 
     if oracle:
@@ -188,12 +196,20 @@ def _expectation(n_looks: int, is_reference: bool, oracle: bool) -> _Expectation
         return _Expectation("expect: the reference model's measured accuracy is missing from this install "
                             "(edge/reference_eval.json); docs/reference-model.md has it", None)
     stale = "" if ev.current else " (measured on another build of the bundle than the one installed)"
+    figure = ev.at(max_looks)
+    if figure is None:  # a count nobody measured: say so rather than scale CR@1
+        return _Expectation(f"expect: the reference model's completion at up to {max_looks} looks was not "
+                            f"measured (edge/reference_eval.json has CR@1 {ev.cr_first:.1%}{stale})", None)
+    name = f"CR@{max_looks}"
+    rate, expected = figure.cr, figure.cr * n_looks
     return _Expectation(
         f"expect: the reference model's measured held-out accuracy{stale}: IoU>0.5 {ev.iou_hit:.1%}, "
-        f"completion CR@1 {ev.cr_first:.1%} over {ev.episodes} episodes (seed {ev.seed}; {ev.source}). So "
-        f"about {ev.expected(n_looks):.1f} of these {n_looks} looks should complete, and none with "
-        f"probability {ev.chance_of_none(n_looks):.0%}: a weak toy model, not a broken pipeline "
-        f"(`--action-source oracle` shows the pipeline completing)", ev.cr_first)
+        f"completion CR@1 {ev.cr_first:.1%}"
+        + (f", {name} {rate:.1%} ({figure.looks_mean:.2f} looks an instruction)" if max_looks > 1 else "")
+        + f" over {ev.episodes} episodes (seed {ev.seed}; {ev.source}). So about {expected:.1f} of these "
+        f"{n_looks} instructions should complete, and none with probability {(1.0 - rate) ** n_looks:.0%}: "
+        f"a weak toy model, not a broken pipeline (`--action-source oracle` shows the pipeline completing)",
+        rate, name=name)
 
 
 def _save_demo_frames(client: Any, got: dict[str, Any], camera: Any, stem: Path, instruction: str,

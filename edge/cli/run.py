@@ -167,6 +167,7 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
                           notifier=notifier,
                           fault_injector=_inject_sim_fault if config.debug_faults else None)
         service_box.append(service)
+        log_event("max_looks_default", looks=service.max_looks_default, why=service.max_looks_why)
         service.recorder = recorder
         service.live = live
         # listening from the start: during start-up homing /healthz answers 503 "homing" with progress
@@ -293,6 +294,9 @@ class _Numbers(click.ParamType):
               help="Reopen a lost mount by itself, homing again where the board was reset  "
                    "[default: reconnect]")
 @click.option("--threads", type=int, help=THREADS_HELP + "  [default: 0]")
+@click.option("--max-looks", type=click.IntRange(0, 10),
+              help="Looks a request gets when it names none (the closed loop); 0 = auto: the count the "
+                   "measured figures pick on the shipped reference bundle, 1 elsewhere  [default: 0]")
 @click.option("--queue-size", type=int, help="Requests that may wait for the mount  [default: 4]")
 @click.option("--deadline-s", type=float, help="Longest time a request may take, seconds  [default: 30]")
 @click.option("--settle-ms", type=float, help="Wait after a move before the after-frame, ms  [default: 100]")
@@ -431,7 +435,8 @@ def _client_from(api: str | None, token: str | None, config_path: str | None, ti
 @click.option("--json", "as_json", is_flag=True, help="Print the daemon's whole JSON answer.")
 @click.option("--timeout-s", type=float, default=60.0, show_default=True,
               help="Seconds to wait for the daemon's answer (a look that homes first takes longer).")
-@click.option("--max-looks", type=int, help="Look again from the after-pose, up to K looks  [default: 1]")
+@click.option("--max-looks", type=int, help="Look again from the after-pose, up to K looks  [default: the "
+                                           "daemon's, GET /v1/status max_looks_default]")
 def look(instruction: str, api: str | None, token: str | None, config_path: str | None, no_execute: bool,
          start_pose: str | None, action_source: str | None, save: str | None, as_json: bool,
          timeout_s: float, max_looks: int | None) -> None:

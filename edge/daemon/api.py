@@ -1,6 +1,6 @@
 """The daemon's local HTTP + JSON API (http.server), and a small client for it.
 
-    POST /v1/look        {instruction, execute=true, start_pose, action_source, max_looks=1, deadline_s}
+    POST /v1/look        {instruction, execute=true, start_pose, action_source, max_looks, deadline_s}
     GET  /v1/frame.jpg   the latest camera frame; ?id=N one of the recent before/after frames
     GET  /v1/status      mount state, pose, limits, queue, stage, link events
     POST /v1/home        {axes: ["pan", ...]}  (reopens a lost link first)
@@ -84,7 +84,9 @@ class Api:
             "execute": _bool(body, "execute", True),
             "start_pose": _choice(body, "start_pose", START_POSES, self.config.start_pose),
             "action_source": _choice(body, "action_source", ACTION_SOURCES, self.config.action_source),
-            "max_looks": check_max_looks(body.get("max_looks", 1)),  # the re-look (edge.daemon.looks)
+            # the re-look (edge.daemon.looks); unnamed: the daemon's default (measured figures, or max_looks)
+            "max_looks": check_max_looks(body.get("max_looks",
+                                                  getattr(self.service, "max_looks_default", 1))),
         }
         return params, _deadline(body)
 

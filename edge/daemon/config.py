@@ -130,6 +130,9 @@ class EdgeConfig:
     max_body_bytes: int = 16384
     max_instruction_chars: int = 500
     action_source: str = "model"             # one of ACTION_SOURCES
+    # /v1/look's max_looks when a request names none; 0 = auto: the figure-chosen count on a bundle whose
+    # closed loop was measured (the reference model's edge/reference_eval.json), else 1 (edge.daemon.looks)
+    max_looks: int = 0
     threads: int = 0                         # onnxruntime intra-op threads; 0 = auto (edge.inference.threads)
     providers: tuple[str, ...] = ()          # onnxruntime execution providers (empty = CPU)
     frames_kept: int = 16                    # after-frames kept for /v1/frame.jpg?id=
@@ -219,7 +222,7 @@ _CHOICES = {"bridge": BRIDGES, "start_pose": START_POSES, "home_on_start": HOME_
             "action_source": ACTION_SOURCES, "log_level": LOG_LEVELS}
 _POSITIVE = {"queue_size", "deadline_s", "move_timeout_s", "max_body_bytes", "max_instruction_chars",
              "frames_kept"}
-_NON_NEGATIVE = {"settle_ms", "threads"}  # threads = 0: auto
+_NON_NEGATIVE = {"settle_ms", "threads", "max_looks"}  # threads = 0, max_looks = 0: auto
 
 
 _POSITIVE |= {"record_max_bytes", "record_file_bytes", "record_file_s"}  # the recorder's caps
@@ -290,6 +293,8 @@ def _coerce(key: str, value: Any, where: str) -> Any:
             parse_live(value)
         except ValueError as exc:
             raise ConfigError(f"{where}: {exc}") from None
+    if key == "max_looks" and value > 10:  # edge.daemon.looks.MAX_LOOKS
+        raise bad("0 (auto) or a whole number of looks from 1 to 10")
     if key == "live_frame_hz" and not 0 <= value <= LIVE_FRAME_HZ_MAX:
         raise bad(f"a rate from 0 (no live frames) to {LIVE_FRAME_HZ_MAX:g} frames a second")
     return value

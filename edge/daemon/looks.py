@@ -10,6 +10,7 @@ live limits, checks and timings), and the request's one deadline covers the whol
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -26,6 +27,30 @@ def check_max_looks(value: Any) -> int:
         raise BadRequest(f"max_looks = {value!r} must be a whole number from 1 to {MAX_LOOKS}",
                          fix="send max_looks 1 (a single look) or up to 10 looks")
     return value
+
+
+def default_max_looks(configured: int, manifest: Path | None) -> tuple[int, str]:
+    """The `max_looks` a look gets when its request names none, and why.
+
+    `configured` (edge.toml's max_looks, `run --max-looks`) wins when it is not 0. 0 is auto: on a
+    bundle whose closed loop was measured (the shipped reference model's `edge/reference_eval.json`,
+    checked against the running bundle's manifest) the figure MAX_LOOKS_RULE picks; on any other bundle
+    1, the paper's single pass, since no figure says what more looks would buy there.
+    """
+    from edge.inference.reference import MAX_LOOKS_RULE, choose_max_looks, load_reference_eval
+
+    if configured:
+        return check_max_looks(configured), "max_looks in the settings"
+    figures = load_reference_eval()
+    if figures is None or manifest is None or not figures.describes(manifest):
+        return 1, "the paper's single pass: no closed-loop figures were measured on this bundle"
+    chosen = choose_max_looks(figures.closed_loop)
+    if chosen is None:
+        return 1, "the paper's single pass: this bundle's figures have no closed-loop measurement"
+    measured = ", ".join(f"CR@{f.max_looks} {f.cr:.1%} at {f.looks_mean:.2f} looks"
+                         for f in figures.closed_loop)
+    return chosen.max_looks, (f"{MAX_LOOKS_RULE}, measured on this bundle over {figures.episodes} "
+                              f"held-out episodes: {measured}")
 
 
 def box_meets_criterion(bbox: Sequence[float], frame: np.ndarray) -> bool:

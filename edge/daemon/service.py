@@ -39,6 +39,7 @@ from edge.daemon.errors import (
 from edge.daemon.frames import FrameStore
 from edge.daemon.job import Job
 from edge.daemon.logs import Metrics, log_event, pose_text
+from edge.daemon.looks import default_max_looks
 from edge.daemon.mount_link import STARTING, MountLink
 from edge.daemon.requests import RequestHandlers
 from edge.daemon.sdnotify import Notifier
@@ -95,6 +96,10 @@ class Service(MountLink, RequestHandlers):
         self._last_error: str | None = None
         self._grab_lock = threading.Lock()  # camera objects need not be thread-safe
         self.decision_s: float | None = None  # how long the warm-up decision took
+        bundle_path = getattr(getattr(runtime, "bundle", None), "path", None)
+        # a look's max_looks when its request names none, and why (the measured figures, or the setting)
+        self.max_looks_default, self.max_looks_why = default_max_looks(
+            config.max_looks, None if bundle_path is None else bundle_path / "manifest.json")
         self.stage = "created"
         self._init_link()
 
@@ -322,6 +327,7 @@ class Service(MountLink, RequestHandlers):
             "healthy": self.health()["ok"],
             "stage": self.stage,
             "link": self.link_status(),
+            "max_looks_default": {"value": self.max_looks_default, "why": self.max_looks_why},
         }
         if mount is not None:
             status = mount.status()

@@ -48,10 +48,34 @@ REFERENCE_EVAL_FILE = "reference_eval.json"  # beside the bundle (package data),
 
 
 @dataclass(frozen=True)
+class ClosedLoopFigure:
+    """The closed loop measured at one `max_looks` (edge.daemon.looks): CR after up to that many looks,
+    the looks a request took on average, and an episode's mean wall time in the eval (mock mount)."""
+
+    max_looks: int
+    cr: float
+    looks_mean: float
+    episode_ms: float | None = None
+
+
+MAX_LOOKS_RULE = "the fewest looks within 2 points of the best completion rate"
+
+
+def choose_max_looks(figures: tuple[ClosedLoopFigure, ...], within: float = 0.02) -> ClosedLoopFigure | None:
+    """MAX_LOOKS_RULE over the measured figures; None when there are none. A look beyond that one
+    costs a decision and a move for less than `within` of completion."""
+    if not figures:
+        return None
+    best = max(f.cr for f in figures)
+    return min((f for f in figures if f.cr >= best - within), key=lambda f: f.max_looks)
+
+
+@dataclass(frozen=True)
 class ReferenceEval:
     """The reference model's measured held-out accuracy (`edge/reference_eval.json`): the share of
     episodes with IoU > 0.5 and the completion rate after one look (CR@1), over `episodes` episodes of
-    seed `seed`. `current`: it names the manifest of the bundle installed (False: another build)."""
+    seed `seed`; `closed_loop`: CR at `max_looks` 1, 2, 3 where the ship script measured them.
+    `current`: it names the manifest of the bundle installed (False: another build)."""
 
     iou_hit: float
     cr_first: float
@@ -59,6 +83,8 @@ class ReferenceEval:
     seed: int
     source: str
     current: bool
+    bundle_manifest_sha256: str | None = None
+    closed_loop: tuple[ClosedLoopFigure, ...] = ()
 
     def expected(self, looks: int) -> float:
         """Completed looks to expect out of `looks` single looks at this completion rate."""
@@ -67,6 +93,20 @@ class ReferenceEval:
     def chance_of_none(self, looks: int) -> float:
         """The probability that none of `looks` independent looks completes."""
         return (1.0 - self.cr_first) ** looks
+
+    def at(self, max_looks: int) -> ClosedLoopFigure | None:
+        """The closed loop's figure at `max_looks` (1: CR@1), None where it was not measured."""
+        if max_looks == 1 and not any(f.max_looks == 1 for f in self.closed_loop):
+            return ClosedLoopFigure(1, self.cr_first, 1.0)
+        return next((f for f in self.closed_loop if f.max_looks == max_looks), None)
+
+    def describes(self, manifest: Path) -> bool:
+        """Whether these figures were measured on the bundle whose manifest.json is `manifest`."""
+        try:
+            digest = hashlib.sha256(manifest.read_bytes()).hexdigest()
+        except OSError:
+            return False
+        return self.bundle_manifest_sha256 is not None and digest == self.bundle_manifest_sha256
 
 
 def reference_eval_path() -> Path:
@@ -80,9 +120,13 @@ def load_reference_eval(path: Path | None = None) -> ReferenceEval | None:
         data = json.loads(path.read_text(encoding="utf-8"))
         manifest = reference_bundle_dir() / "manifest.json"
         digest = hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None
+        loop = tuple(sorted((ClosedLoopFigure(int(k), float(f["cr"]), float(f["looks_mean"]),
+                                              None if f.get("episode_ms") is None else float(f["episode_ms"]))
+                             for k, f in (data.get("closed_loop") or {}).items()), key=lambda f: f.max_looks))
         return ReferenceEval(iou_hit=float(data["iou_hit"]), cr_first=float(data["cr_first"]),
                              episodes=int(data["episodes"]), seed=int(data["seed"]),
                              source=str(data.get("source", path.name)),
-                             current=digest is not None and data.get("bundle_manifest_sha256") == digest)
-    except (OSError, ValueError, KeyError, TypeError):
+                             current=digest is not None and data.get("bundle_manifest_sha256") == digest,
+                             bundle_manifest_sha256=data.get("bundle_manifest_sha256"), closed_loop=loop)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None

@@ -24,7 +24,9 @@ def start_recording_daemon(record_dir: Path, **overrides):
 
     config = load_config(None, {
         "port": "sim://?fast=1", "camera": RECORDED_CAMERA, "bundle": "reference", "listen": "127.0.0.1:0",
-        "start_pose": "home", "settle_ms": 0.0, "threads": 1, "record": str(record_dir), **overrides,
+        "start_pose": "home", "settle_ms": 0.0, "threads": 1, "record": str(record_dir),
+        "max_looks": 1,  # one recorded look per request (the reference bundle's auto default re-looks)
+        **overrides,
     }, default_path=Path("/nonexistent/edge.toml"))
     return assemble(config)
 

@@ -72,9 +72,11 @@ def test_the_accuracy_file_describes_the_installed_reference_bundle():
 
 
 def test_the_demo_says_what_to_expect_and_sets_the_count_against_it(tmp_path):
-    from edge.inference.reference import load_reference_eval
+    from edge.inference.reference import choose_max_looks, load_reference_eval
 
     ev = load_reference_eval()
+    looks = choose_max_looks(ev.closed_loop)  # the daemon's default on this bundle: the measured choice
+    assert looks is not None, "edge/reference_eval.json has no closed_loop figures"
     got = CliRunner().invoke(main, ["demo", "-n", "1", "--out", str(tmp_path / "m")])
     assert got.exit_code == 0, got.output
     lines = got.output.splitlines()
@@ -84,7 +86,12 @@ def test_the_demo_says_what_to_expect_and_sets_the_count_against_it(tmp_path):
     assert f"IoU>0.5 {ev.iou_hit:.1%}" in lines[expect] and f"CR@1 {ev.cr_first:.1%}" in lines[expect]
     assert f"over {ev.episodes} episodes" in lines[expect]
     last = next(line for line in lines if line.startswith("completion criterion met"))
-    assert f"of 1 at the measured CR@1 {ev.cr_first:.1%}" in last
+    assert f"of 1 at the measured CR@{looks.max_looks} {looks.cr:.1%}" in last
+    assert f"each instruction: up to {looks.max_looks} look" in got.output
+    one = CliRunner().invoke(main, ["demo", "-n", "1", "--max-looks", "1", "--out", str(tmp_path / "one")])
+    assert one.exit_code == 0, one.output
+    assert f"of 1 at the measured CR@1 {ev.cr_first:.1%}" in one.output
+    assert "up to 1 look (max_looks in the settings)" in one.output
 
 
 def test_the_oracle_demo_completes_every_look_through_the_geometry(tmp_path):

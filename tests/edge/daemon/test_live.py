@@ -59,7 +59,8 @@ def free_port() -> int:
 def make_daemon(**overrides):
     config = load_config(None, {
         "port": "sim://?fast=1", "camera": CAMERA, "bundle": "reference", "listen": "127.0.0.1:0",
-        "start_pose": "home", "settle_ms": 0.0, "threads": 1, "live": f"127.0.0.1:{free_port()}",
+        "start_pose": "home", "settle_ms": 0.0, "threads": 1, "max_looks": 1,  # one look per request
+        "live": f"127.0.0.1:{free_port()}",
         **overrides}, **NO_DEFAULT)
     return assemble(config)
 

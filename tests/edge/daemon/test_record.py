@@ -36,7 +36,8 @@ INSTRUCTIONS = ["Where is the red cup?", "Find the book.", "What is the brand of
 def make_daemon(record_dir: Path, **overrides):
     config = load_config(None, {
         "port": "sim://?fast=1", "camera": CAMERA, "bundle": "reference", "listen": "127.0.0.1:0",
-        "start_pose": "home", "settle_ms": 0.0, "threads": 1, "record": str(record_dir), **overrides,
+        "start_pose": "home", "settle_ms": 0.0, "threads": 1, "max_looks": 1,  # one look per request
+        "record": str(record_dir), **overrides,
     }, default_path=Path("/nonexistent/edge.toml"))
     return assemble(config)
 
@@ -124,7 +125,7 @@ def test_a_kill_9_keeps_every_complete_look(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "edge.cli", "run", "--port", "sim://?fast=1", "--camera", CAMERA,
          "--bundle", "reference", "--listen", "127.0.0.1:0", "--threads", "1", "--settle-ms", "0",
-         "--start-pose", "home", "--record", str(rec_dir)],
+         "--start-pose", "home", "--max-looks", "1", "--record", str(rec_dir)],
         cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
         address = None

@@ -118,6 +118,13 @@ def test_the_api_validates_max_looks():
     params, _ = api.parse_look({"instruction": "Look at the pen.", "max_looks": 2})
     assert params["max_looks"] == 2
     assert api.parse_look({"instruction": "Look at the pen."})[0]["max_looks"] == 1
+
+    class Service:
+        max_looks_default = 3  # the daemon's (edge.daemon.looks.default_max_looks)
+
+    api = Api(service=Service(), config=EdgeConfig(listen="127.0.0.1:0"))
+    assert api.parse_look({"instruction": "Look at the pen."})[0]["max_looks"] == 3
+    assert api.parse_look({"instruction": "Look at the pen.", "max_looks": 1})[0]["max_looks"] == 1
     for bad in (0, 11, 1.5, True, "2"):
         with pytest.raises(BadRequest, match="max_looks"):
             api.parse_look({"instruction": "Look at the pen.", "max_looks": bad})
