@@ -2,6 +2,9 @@
 
 The stages (issue 7), each a function of a `Mount` and a frame grabber, run by `calibrate()`:
 
+0. `onvif_units_stage` (ONVIF cameras only, `edge.calibration.onvif_units`): degrees per pan/tilt
+   camera unit from the picture; the mount then moves in those units for every later stage, and the
+   file gets them as `units`.
 1. `measure_mount`: home, take the usable travel of each axis (the firmware's settings; with
    `Settings.probe_switches`, opt-in, each pan/tilt far end is measured by driving the axis slowly
    into its limit switch, `Mount.probe_travel_end`), set soft limits with a margin.
@@ -24,6 +27,7 @@ a residual still too large after retries. Nothing is written until every stage h
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -39,6 +43,7 @@ from edge.calibration.measure import (
     require_measurable,
 )
 from edge.calibration.mount_stage import measure_mount, measuring_pose
+from edge.calibration.onvif_units import onvif_units_stage
 from edge.calibration.stage import (
     STAGES,
     AngularScale,
@@ -80,9 +85,15 @@ def calibrate(
         raise CalibrationError(f"unknown stage(s) {unknown}: choose from {', '.join(STAGES)}")
     ctx = Context(mount, grab, settings or Settings(), progress or (lambda _m: None))
     try:
-        return _run_stages(ctx, unit_id, bridge, stages, previous, target)
+        onvif = onvif_units_stage(ctx, stages, previous)  # first: the stages after it measure in degrees
+        cal = _run_stages(ctx, unit_id, bridge, stages, previous, target)
     except MeasurementError as exc:  # one not caught inside a stage's retry loop
         raise CalibrationError(str(exc)) from None
+    if onvif is None:
+        return cal
+    return dataclasses.replace(cal, units=onvif.units,
+                               measurements={**cal.measurements, **onvif.measurements},
+                               methods={**cal.methods, **onvif.methods})
 
 
 def _run_stages(

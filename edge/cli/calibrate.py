@@ -25,11 +25,13 @@ def _parse_steps(value: str) -> list[str]:
 
 
 @click.group("calibrate", invoke_without_command=True)
-@click.option("--port", help="Mount port: /dev/ttyUSB0, a pty path, or sim:// (mock firmware). Required.")
+@click.option("--port", help="Mount port: /dev/ttyUSB0, a pty path, sim:// (mock firmware), or "
+              "onvif://USER@HOST[:PORT] (an ONVIF PTZ camera). Required.")
 @click.option(
     "--camera",
     "camera_spec",
-    help="Camera on the mount: device index/path, URL, or sim:... (virtual PTZ camera). Required.",
+    help="Camera on the mount: device index/path, URL, sim:... (virtual PTZ camera), or onvif / "
+    "onvif:snapshot (the ONVIF camera's own picture: its stream, else snapshots). Required.",
 )
 @click.option(
     "--target",
@@ -40,10 +42,17 @@ def _parse_steps(value: str) -> list[str]:
 )
 @click.option(
     "--bridge",
-    type=click.Choice(["grbl", "modbus"]),
+    type=click.Choice(["grbl", "modbus", "onvif"]),
     default="grbl",
     show_default=True,
-    help="Firmware bridge.",
+    help="Firmware bridge. onvif: also measures the camera's degrees per pan/tilt unit and writes them "
+    "as the file's `units`.",
+)
+@click.option(
+    "--password-file",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="ONVIF: the camera's password (first line); default $EYEVLA_ONVIF_PASSWORD.",
 )
 @click.option(
     "--id",
@@ -100,6 +109,7 @@ def calibrate_command(
     camera_spec: str | None,
     target_path: str | None,
     bridge: str,
+    password_file: str | None,
     unit_id: str | None,
     out: str | None,
     steps: str,
@@ -166,7 +176,7 @@ def calibrate_command(
     settings = Settings(
         margin_deg=margin, zoom_max_units=zoom_max, settle_s=settle, probe_switches=probe_switches
     )
-    cal = _run(port, camera_spec, bridge, unit, stages, previous, settings, target)
+    cal = _run(port, camera_spec, bridge, unit, stages, previous, settings, target, password_file)
 
     from edge.calibration.file import save_calibration
 
@@ -258,19 +268,20 @@ def target_command(out: str, squares: str, dpi: int, square_mm: float | None) ->
     )
 
 
-def _run(port, camera_spec, bridge, unit, stages, previous, settings, target=None):
+def _run(port, camera_spec, bridge, unit, stages, previous, settings, target=None, password_file=None):
     """Open the mount and camera, run the stages, and always stop and close both."""
     from edge.calibration.run import calibrate
     from edge.calibration.stage import CalibrationError
     from firmware_bridge import MountError, open_mount
 
+    opts = {"password_file": password_file} if bridge == "onvif" else {}
     try:
-        mount = open_mount(port, bridge=bridge)
+        mount = open_mount(port, bridge=bridge, **opts)
     except (MountError, OSError) as exc:
         raise click.ClickException(f"cannot open the mount on {port}: {exc}") from None
     camera = None
     try:
-        camera = _open_camera(camera_spec, mount)
+        camera = _open_camera(camera_spec, mount, password_file)
         return calibrate(
             mount,
             # a frame taken after the move (and the settle time), not one still buffered from before it
@@ -297,14 +308,30 @@ def _run(port, camera_spec, bridge, unit, stages, previous, settings, target=Non
         mount.close()
 
 
-def _open_camera(spec: str, mount):
+def _open_camera(spec: str, mount, password_file: str | None = None):
     """The camera; a virtual camera renders the pose the mount actually has.
 
     With the in-process mock firmware (`sim://`) that is the simulator's physical pose (backlash
-    included); with real firmware, the position the firmware reports.
+    included); with real firmware, the position the firmware reports. `onvif` / `onvif:snapshot`: the
+    ONVIF camera's own picture (never a virtual camera posed by the mount's position: that would
+    measure the unit map it is given, not the camera's).
     """
     from edge.camera.open import open_camera
 
+    if spec in ("onvif", "onvif:snapshot"):
+        from edge.camera.snapshot import open_onvif_camera
+        from edge.frames import CameraError
+        from firmware_bridge import MountError
+        from firmware_bridge.onvif.address import read_password
+
+        link = getattr(mount, "link", None)
+        if link is None:
+            raise click.ClickException(f"--camera {spec} needs --bridge onvif (the picture comes from the "
+                                       f"camera)")
+        try:
+            return open_onvif_camera(link, read_password(password_file), prefer_stream=spec == "onvif")
+        except (CameraError, MountError) as exc:
+            raise click.ClickException(f"cannot open the camera {spec!r}: {exc}") from None
     pose_source = None
     if spec.startswith("sim:"):
         sim = getattr(mount, "simulator", None)

@@ -24,6 +24,7 @@ log = logging.getLogger(__name__)
 POLL_S = 0.05  # GetStatus while waiting for a move
 SETTLE_S = 1.0  # holding still this long is idle, wherever the camera is (see wait_idle)
 ARRIVED_FRACTION = 0.005  # of an axis's space: "at the target" for a camera that rounds positions
+REPORT_ROUNDING = 1e-5  # of an axis's space: how far a reported position may be rounded (see _onto_limits)
 NO_HOMING = "no homing: a PTZ camera references itself; 'homed' means it reports a position (GetStatus)"
 
 
@@ -56,6 +57,14 @@ class OnvifMount(Mount):
         super().set_limits(limits)
         self._limits, self.limit_notes = inside(limits, self.device_space)
 
+    def set_units(self, units: OnvifUnits) -> None:
+        """Use another map between mount units and the camera's spaces (calibration measures one). The
+        soft limits become the camera's whole space in the new units: the old ones were in the old."""
+        self.units = units
+        self.device_space = units.device_limits(self.spaces)
+        self._limits, self.limit_notes = self.device_space, ()
+        self._target = None
+
     # ---- reading -----------------------------------------------------------------------------------
     def _status(self) -> PtzStatus:
         return self.link.status()
@@ -76,7 +85,23 @@ class OnvifMount(Mount):
                 f"from a pose nobody knows; check the camera's PTZ settings",
                 port=self.port,
             )
-        return self.units.to_pose(status.pan, status.tilt, status.zoom)
+        return self._onto_limits(self.units.to_pose(status.pan, status.tilt, status.zoom))
+
+    def _onto_limits(self, pose: Pose) -> Pose:
+        """A reported position a rounding away from a soft limit, on it. Cameras report xs:float values,
+        often rounded to a few decimals: a move to the widest zoom (2/900 of the space) reads back as
+        1.9998 units, just outside limits that start at 2, and nothing could move from there."""
+        values = []
+        for axis in AXES:
+            value, lim = pose.value(axis), self._limits.axis(axis)
+            space = self.device_space.axis(axis)
+            slack = REPORT_ROUNDING * (space.max - space.min)
+            if lim.min - slack <= value < lim.min:
+                value = lim.min
+            elif lim.max < value <= lim.max + slack:
+                value = lim.max
+            values.append(value)
+        return Pose(*values)
 
     def position(self) -> Pose:
         return self._pose_of(self._status())
@@ -98,9 +123,9 @@ class OnvifMount(Mount):
                 MountState.UNKNOWN, None, self.homed, port=self.port, detail=str(exc), time_s=time.monotonic()
             )
         self._refresh_homed(got)
-        pose = (
-            None if got.pan is None or got.tilt is None else self.units.to_pose(got.pan, got.tilt, got.zoom)
-        )
+        pose = None
+        if got.pan is not None and got.tilt is not None:
+            pose = self._onto_limits(self.units.to_pose(got.pan, got.tilt, got.zoom))
         state = MountState.RUN if got.moving else MountState.IDLE
         parts = [
             state.value,  # first, as a firmware's raw state line would be (`eyevla-edge status` shows it)
