@@ -134,8 +134,10 @@ class MountLink:
         self.link_event("mount_reconnected", port=mount.port, attempt=self._reconnect_attempts, homed=homed)
         self._reconnect_attempts = 0
         if homed:
-            self.link_event("homing_proof_kept", port=mount.port,
-                            why="the board carries this bridge's homing marker: it was not reset")
+            # a mount that references itself (an ONVIF camera) says why in its reference_note
+            why = (getattr(mount, "reference_note", None)
+                   or "the board carries this bridge's homing marker: it was not reset")
+            self.link_event("homing_proof_kept", port=mount.port, why=why)
         elif self.config.home_on_start != "never":
             self._rehome(mount)
         self.set_stage("ready" if self._mount is mount else "lost")  # lost again while re-homing

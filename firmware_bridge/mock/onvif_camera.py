@@ -11,7 +11,8 @@ the edge side gives it the virtual camera's renderer (`edge.sim.onvif_picture`),
 package may not import `edge`.
 
 `stop()` takes it off the network (connections refused) with its head's state kept, and `start()`
-brings it back on the same port: a camera that lost power or network, for the link watchdog's tests.
+brings it back on the same port: a camera that lost power, for the link watchdog's tests. `mute()`
+keeps the connections but answers nothing until `unmute()`: a pulled network cable.
 
     camera = MockOnvifCamera(password="secret", picture=render).start()
     open_mount(f"onvif://admin@127.0.0.1:{camera.port}", bridge="onvif", password_file=...)
@@ -63,6 +64,8 @@ class MockOnvifCamera:
         self._server: _Server | None = None
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
+        self._answering = threading.Event()
+        self._answering.set()
 
     # ---- life --------------------------------------------------------------------------------------
     def start(self) -> MockOnvifCamera:
@@ -90,6 +93,20 @@ class MockOnvifCamera:
                 thread.join(timeout=5)
 
     close = stop
+
+    def mute(self) -> None:
+        """Hold every request unanswered (until `unmute()` or `stop()`)."""
+        self._answering.clear()
+
+    def unmute(self) -> None:
+        self._answering.set()
+
+    def wait_until_answering(self) -> bool:
+        """Block a request while muted; False when the camera stopped meanwhile (answer nothing)."""
+        while not self._answering.wait(0.05):
+            if self._server is None:
+                return False
+        return self._server is not None
 
     def __enter__(self) -> MockOnvifCamera:
         return self.start()
@@ -162,8 +179,15 @@ class _Handler(http.server.BaseHTTPRequestHandler):
 
     def do_POST(self) -> None:
         length = int(self.headers.get("Content-Length") or 0)
-        status, body = self.camera.answer(self.rfile.read(length))
-        self._send(status, body, 'application/soap+xml; charset="utf-8"')
+        data = self.rfile.read(length)
+        if not self.camera.wait_until_answering():
+            self.close_connection = True
+            return
+        status, body = self.camera.answer(data)
+        try:
+            self._send(status, body, 'application/soap+xml; charset="utf-8"')
+        except OSError:  # the camera was stopped while this answer was on its way
+            self.close_connection = True
 
     def do_GET(self) -> None:
         if self.path.split("?")[0] != "/onvif/snapshot.jpg":

@@ -364,7 +364,7 @@ class OnvifLink:
             if self._answered:
                 return ConnectionLost(
                     f"{where} stopped answering ({operation}: {type(cause).__name__}); "
-                    f"check its power and network, then POST /v1/home to reconnect",
+                    f"check its power and network (the daemon reconnects by itself once it answers)",
                     port=where,
                 )
             return NoResponse(

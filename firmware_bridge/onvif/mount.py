@@ -17,6 +17,7 @@ from typing import Any
 from firmware_bridge.errors import ConnectionLost, HomingError, LimitError, MountError, MountTimeout
 from firmware_bridge.mount import AXES, Mount, MountState, MountStatus, Pose, SoftLimits
 from firmware_bridge.onvif.link import UNREADABLE, OnvifLink, PtzStatus
+from firmware_bridge.onvif.link_check import OnvifLinkCheck
 from firmware_bridge.onvif.units import OnvifUnits, inside
 
 log = logging.getLogger(__name__)
@@ -28,8 +29,10 @@ REPORT_ROUNDING = 1e-5  # of an axis's space: how far a reported position may be
 NO_HOMING = "no homing: a PTZ camera references itself; 'homed' means it reports a position (GetStatus)"
 
 
-class OnvifMount(Mount):
+class OnvifMount(OnvifLinkCheck, Mount):
     """One media profile of one ONVIF camera. Open with `open_mount("onvif://…", bridge="onvif")`."""
+
+    reference_note = NO_HOMING  # why a reconnected camera needs no homing (the daemon's link event says it)
 
     def __init__(
         self,
@@ -67,6 +70,7 @@ class OnvifMount(Mount):
 
     # ---- reading -----------------------------------------------------------------------------------
     def _status(self) -> PtzStatus:
+        self._raise_if_lost()
         return self.link.status()
 
     def _refresh_homed(self, status: PtzStatus) -> None:
