@@ -33,6 +33,7 @@ from edge.calibration.stage import CalibrationError, Context
 
 PAN_STEP_DEG = 12.0  # nominal degrees (the uncalibrated map): about a fifth of a typical widest view
 TILT_STEP_DEG = 9.0
+WIDE_FRACTION = 0.25  # the second pass's steps: a quarter of the view (pairs up to half a view apart)
 MIN_MATCHES = 40
 MAX_RESIDUAL_PX = 1.5  # RMS of the rotation fit: above it the camera does not turn about its centre
 
@@ -146,33 +147,29 @@ def _frames(ctx: Context, axis: str, start: tuple[float, float],
     return out
 
 
-def measure_onvif_units(ctx: Context, start: tuple[float, float] = (0.0, 0.0)) -> UnitScale:
-    """Degrees per pan and tilt unit at the widest zoom (see the module docstring)."""
-    width, height = ctx.frame_size or (0, 0)
-    pairs: list[_Pair] = []
-    for axis, step in (("pan", PAN_STEP_DEG), ("tilt", TILT_STEP_DEG)):
-        shots = _frames(ctx, axis, start, step)
-        if not width:
-            height, width = shots[0][1].shape[:2]
-        centre = np.array([width / 2.0, height / 2.0])
-        for (u0, f0), (u1, f1) in ((shots[0], shots[1]), (shots[1], shots[2]), (shots[0], shots[2])):
-            if abs(u1 - u0) < 1e-6:
-                raise CalibrationError(
-                    f"onvif units: the camera reports the same {axis} position after a {step:g} deg step: "
-                    f"its {axis} does not move (check the camera's PTZ settings)")
-            try:
-                src, dst = matched_points(f0, f1)
-            except WeakMatch as exc:
-                raise CalibrationError(
-                    f"onvif units: {axis} step of {u1 - u0:+.4f} camera units: {exc}; point the camera at a "
-                    f"textured scene that fills the view at the widest zoom") from None
-            pairs.append(_Pair(axis, u1 - u0, src - centre, dst - centre))
-    focal, residual = fit_focal(pairs, width)
-    if residual > MAX_RESIDUAL_PX:
-        raise CalibrationError(
-            f"onvif units: the views do not fit a camera turning about its centre (residual "
-            f"{residual:.2f} px over {MAX_RESIDUAL_PX} px): keep the scene still and far (metres, not "
-            f"centimetres) from the camera")
+def _step_pairs(ctx: Context, axis: str, start: tuple[float, float], step: float) -> list[_Pair]:
+    """Frame pairs one and two `step`s (nominal degrees) apart on `axis`, points centred on the frame."""
+    shots = _frames(ctx, axis, start, step)
+    height, width = shots[0][1].shape[:2]
+    centre = np.array([width / 2.0, height / 2.0])
+    pairs = []
+    for (u0, f0), (u1, f1) in ((shots[0], shots[1]), (shots[1], shots[2]), (shots[0], shots[2])):
+        if abs(u1 - u0) < 1e-6:
+            raise CalibrationError(
+                f"onvif units: the camera reports the same {axis} position after a {step:g} deg step: "
+                f"its {axis} does not move (check the camera's PTZ settings)")
+        try:
+            src, dst = matched_points(f0, f1)
+        except WeakMatch as exc:
+            raise CalibrationError(
+                f"onvif units: {axis} step of {u1 - u0:+.4f} camera units: {exc}; point the camera at a "
+                f"textured scene that fills the view at the widest zoom") from None
+        pairs.append(_Pair(axis, u1 - u0, src - centre, dst - centre))
+    return pairs
+
+
+def _slopes(pairs: list[_Pair], focal: float) -> tuple[dict[str, tuple[float, float]], list[dict[str, Any]]]:
+    """Per axis (degrees per unit, its standard error) from each pair's rotation angle; the samples."""
     samples, slopes = [], {}
     for axis in ("pan", "tilt"):
         units, angles = [], []
@@ -189,8 +186,42 @@ def measure_onvif_units(ctx: Context, start: tuple[float, float] = (0.0, 0.0)) -
         u, a = np.array(units), np.array(angles)
         slope = float((u @ a) / (u @ u))
         spread = a - slope * u
-        sigma = float(math.sqrt((spread @ spread) / max(len(u) - 1, 1) / (u @ u)))
-        slopes[axis] = (slope, sigma)
+        slopes[axis] = (slope, float(math.sqrt((spread @ spread) / max(len(u) - 1, 1) / (u @ u))))
+    return slopes, samples
+
+
+def _wide_steps(ctx: Context, start: tuple[float, float], focal: float,
+                slopes: dict[str, tuple[float, float]]) -> tuple[float, float]:
+    """Nominal steps that turn the camera by WIDE_FRACTION of its view (the perspective that tells the
+    focal length grows with the angle), kept inside the soft limits."""
+    width, height = ctx.frame_size or (0, 0)
+    units: Any = ctx.mount.units  # type: ignore[attr-defined]
+    lim = ctx.mount.limits
+    out = []
+    for axis, size, nominal, centre in (("pan", width, units.pan_deg_per_unit, start[0]),
+                                        ("tilt", height, units.tilt_deg_per_unit, start[1])):
+        view_deg = math.degrees(2 * math.atan(size / 2 / focal))
+        step = WIDE_FRACTION * view_deg / abs(slopes[axis][0]) * abs(nominal)
+        room = min(centre - lim.axis(axis).min - ctx.settings.preload_deg, lim.axis(axis).max - centre)
+        out.append(max(min(step, room), 1.0))
+    return out[0], out[1]
+
+
+def measure_onvif_units(ctx: Context, start: tuple[float, float] = (0.0, 0.0)) -> UnitScale:
+    """Degrees per pan and tilt unit at the widest zoom (see the module docstring): a first pass of
+    fixed nominal steps, then one of steps a quarter of the view wide, all pairs fitted together."""
+    pairs = _step_pairs(ctx, "pan", start, PAN_STEP_DEG) + _step_pairs(ctx, "tilt", start, TILT_STEP_DEG)
+    width = (ctx.frame_size or (0, 0))[0]
+    focal, _ = fit_focal(pairs, width)
+    pan_step, tilt_step = _wide_steps(ctx, start, focal, _slopes(pairs, focal)[0])
+    pairs += _step_pairs(ctx, "pan", start, pan_step) + _step_pairs(ctx, "tilt", start, tilt_step)
+    focal, residual = fit_focal(pairs, width)
+    if residual > MAX_RESIDUAL_PX:
+        raise CalibrationError(
+            f"onvif units: the views do not fit a camera turning about its centre (residual "
+            f"{residual:.2f} px over {MAX_RESIDUAL_PX} px): keep the scene still and far (metres, not "
+            f"centimetres) from the camera")
+    slopes, samples = _slopes(pairs, focal)
     ctx.progress(
         f"  focal length {focal:.1f} px at the widest zoom (rotation fit, residual {residual:.2f} px); "
         f"pan {slopes['pan'][0]:.3f} deg/unit, tilt {slopes['tilt'][0]:.3f} deg/unit")
@@ -243,7 +274,8 @@ def onvif_units_stage(ctx: Context, stages: Any, previous: Any) -> UnitsResult |
         "method": "pan and tilt steps at the widest zoom; SIFT matches; the focal length that makes each "
                   "pair's view change a rotation (Kabsch), then each rotation's angle over the camera units "
                   "the camera reported",
-        "steps_deg_nominal": [PAN_STEP_DEG, TILT_STEP_DEG],
+        "first_steps_deg_nominal": [PAN_STEP_DEG, TILT_STEP_DEG],
+        "second_steps": f"{WIDE_FRACTION:g} of the view",
         "samples": [dict(x) for x in scale.samples],
         "zoom": "zoom units linear in the camera's zoom space (zoom_units_per_unit); its magnification "
                 "curve is the zoom stage's camera.zoom_table",

@@ -231,8 +231,9 @@ def find_port_command(interactive: bool | None) -> None:
 
 
 @click.command("mock")
-@click.option("--bridge", type=click.Choice(["grbl", "modbus"]), default="grbl", show_default=True,
-              help="grbl: the Grbl 1.1 mock on a pty; modbus: three simulated Modbus drives.")
+@click.option("--bridge", type=click.Choice(["grbl", "modbus", "onvif"]), default="grbl", show_default=True,
+              help="grbl: the Grbl 1.1 mock on a pty; modbus: three simulated Modbus drives; onvif: a mock "
+                   "ONVIF PTZ camera on 127.0.0.1 (an optical head over the virtual camera's scene).")
 @click.option("--transport", type=click.Choice(["rtu", "tcp"]), default="rtu", show_default=True,
               help="Modbus only: RTU on a pty, or TCP on 127.0.0.1 (an ephemeral port).")
 @click.option("--link", type=click.Path(dir_okay=False), help="Also make this symlink to the pty.")
@@ -245,10 +246,18 @@ def find_port_command(interactive: bool | None) -> None:
               help="Grbl: keep the simulated optics' pose (backlash included) in this JSON file, for a "
                    "virtual camera in another process: `--camera 'sim:generate?pose_file=FILE'`. Without "
                    "it such a camera sees the firmware's position, which has no backlash.")
+@click.option("--password-file", type=click.Path(dir_okay=False),
+              help="ONVIF: the camera's password (first line) for user admin; without it, no authentication.")
 def mock_command(bridge: str, transport: str, link: str | None, fast: bool, rate: float | None,
-                 accel: float | None, backlash: float, pose_file: str | None) -> None:
-    """Start mock firmware and print its port (a pty path, or tcp://HOST:PORT); Ctrl-C stops it."""
-    if bridge == "modbus":
+                 accel: float | None, backlash: float, pose_file: str | None,
+                 password_file: str | None) -> None:
+    """Start mock firmware and print its port (a pty path, tcp://HOST:PORT or onvif://admin@HOST:PORT);
+    Ctrl-C stops it."""
+    if password_file and bridge != "onvif":
+        raise click.UsageError("--password-file is for --bridge onvif")
+    if bridge == "onvif":
+        _serve_onvif(password_file)
+    elif bridge == "modbus":
         grbl_only = {"--fast": fast, "--rate": rate, "--accel": accel, "--backlash": backlash or None,
                      "--pose-file": pose_file}
         given = [name for name, value in grbl_only.items() if value]
@@ -339,6 +348,26 @@ def _serve_modbus(transport: str, link: str | None) -> None:
         where = f" (link {link})" if link else ""
         click.echo(f"simulated Modbus drives ({transport.upper()}) on {url}{where}: try `eyevla-edge "
                    f"status --bridge modbus --port {link or url}`", err=True)
+        _wait_for_stop()
+
+
+def _serve_onvif(password_file: str | None) -> None:
+    from edge.sim.onvif_picture import optical_picture
+    from firmware_bridge import MountError
+    from firmware_bridge.mock.onvif_camera import MockOnvifCamera
+    from firmware_bridge.onvif.address import read_password
+
+    try:
+        password = read_password(password_file, env={}) if password_file else None
+    except MountError as exc:
+        raise click.ClickException(str(exc)) from None
+    with MockOnvifCamera(password=password, picture=optical_picture()) as camera:
+        address = f"onvif://admin@127.0.0.1:{camera.port}"
+        click.echo(address)
+        g = camera.ptz.geometry
+        click.echo(f"mock ONVIF PTZ camera on {address} (pan ±1 = ±{g.pan_deg_per_unit:g} deg, tilt ±1 = "
+                   f"±{g.tilt_deg_per_unit:g} deg, magnification 1 + {g.mag_max - 1:g}·z^"
+                   f"{g.zoom_exponent:g}; no RTSP: use --camera onvif:snapshot)", err=True)
         _wait_for_stop()
 
 
