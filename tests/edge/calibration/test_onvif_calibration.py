@@ -4,8 +4,9 @@ geometry is known: pan ±1 ↔ ±175°, tilt ±1 ↔ ±45°, magnification 1 + 1
 zoom linear) gets right. The calibration measures it from the camera's snapshots alone and writes the
 `units`; a look after calibration then turns the camera as many degrees as the model asked.
 
-Tolerances (stated in docs/onvif.md §4): degrees per unit within 1 % (0.2-0.5 % measured), the magnification at every
-zoom-table row within 2 % of the mock's curve, the widest horizontal FOV within 1.5 % of the 58° lens.
+Tolerances (stated in docs/onvif.md §4): degrees per unit within 1 % (0.1-0.5 % measured), the
+magnification at every zoom-table row within 2 % of the mock's curve, the widest horizontal FOV within
+1.5 % of the 58° lens.
 """
 
 from __future__ import annotations
