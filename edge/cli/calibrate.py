@@ -132,6 +132,11 @@ def calibrate_command(
     from edge.calibration.file import CalibrationFileError, default_calibration_path, load_calibration
     from edge.calibration.stage import Settings
 
+    if bridge == "onvif" and camera_spec.startswith("sim:"):
+        # posed by the mount's reported position, it would only measure the unit map it is given
+        raise click.BadParameter("with --bridge onvif the picture must be the camera's own: --camera onvif, "
+                                 "onvif:snapshot or its stream URL, not a virtual camera",
+                                 param_hint="--camera")
     target = _load_target(target_path) if target_path else None
 
     stages = _parse_steps(steps)

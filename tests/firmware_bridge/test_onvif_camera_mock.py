@@ -191,6 +191,59 @@ def test_stopped_it_refuses_connections_and_started_again_it_answers_on_the_same
         mount.close()
 
 
+def test_presets_and_a_continuous_move_on_the_head(tmp_path):
+    need_client()
+    from firmware_bridge import open_mount
+    from firmware_bridge.presets import goto_preset, save_preset
+
+    with mock_camera() as cam:
+        mount = open_mount(url(cam), bridge="onvif", password=PASSWORD, state_dir=tmp_path)
+        mount.move_to(-51.0, 9.0, 180.0)
+        save_preset(mount, "door")
+        mount.move_to(40.0, -20.0, 0.0)
+        goto_preset(mount, "door")
+        assert cam.ptz.position() == pytest.approx((-0.3, 0.2, 0.2), abs=1e-5)
+        mount.continuous(pan=0.5, timeout_s=2.0)  # towards the pan soft limit at half speed
+        assert cam.ptz.moving()[0] and cam.ptz.moves[-1][1][0] == pytest.approx(1.0)
+        mount.end_continuous()
+        x, y, _ = cam.ptz.position()
+        assert not any(cam.ptz.moving()) and -0.3 < x <= 1.0 and y == pytest.approx(0.2, abs=1e-5)
+        mount.close()
+
+
+def test_the_mock_command_serves_a_camera_until_it_is_told_to_stop(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    (tmp_path / "pw").write_text("pw\n")
+    command = [sys.executable, "-m", "edge.cli", "mock", "--bridge", "onvif",
+               "--password-file", str(tmp_path / "pw")]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        address = process.stdout.readline().strip()
+        assert address.startswith("onvif://admin@127.0.0.1:"), process.stderr.read()
+        port = int(address.rsplit(":", 1)[1])
+        soap = ('<e:Envelope xmlns:e="http://www.w3.org/2003/05/soap-envelope"><e:Body>'
+                '<GetSystemDateAndTime xmlns="http://www.onvif.org/ver10/device/wsdl"/></e:Body></e:Envelope>')
+        request = urllib.request.Request(f"http://127.0.0.1:{port}/onvif/device_service", soap.encode(),
+                                         {"Content-Type": "application/soap+xml"})
+        with urllib.request.urlopen(request, timeout=10) as reply:
+            assert b"UTCDateTime" in reply.read()
+        request = urllib.request.Request(f"http://127.0.0.1:{port}/onvif/ptz_service", soap.replace(
+            "GetSystemDateAndTime", "GetStatus").replace("ver10/device", "ver20/ptz").encode(),
+            {"Content-Type": "application/soap+xml"})
+        with pytest.raises(urllib.error.HTTPError) as refused:  # no token: the password file is used
+            urllib.request.urlopen(request, timeout=10)
+        assert refused.value.code == 400 and b"NotAuthorized" in refused.value.read()
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=20) == 0
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait(timeout=10)
+
+
 # ---- the schemas -----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def schema(tmp_path_factory):

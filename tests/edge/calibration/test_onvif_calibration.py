@@ -113,3 +113,16 @@ def test_the_units_stage_measures_another_geometry_and_an_inverted_pan():
     assert scale.pan_deg_per_unit == pytest.approx(-120.0, rel=0.01)
     assert scale.tilt_deg_per_unit == pytest.approx(60.0, rel=0.01)
     assert scale.focal_px == pytest.approx(160 / np.tan(np.radians(29.0)), rel=0.01)  # the 58° lens
+
+
+def test_a_virtual_camera_is_refused_for_an_onvif_calibration(tmp_path):
+    """A `sim:` camera is posed by the mount's reported position: it would measure the map it is given."""
+    from click.testing import CliRunner
+
+    from edge.cli.main import main
+
+    result = CliRunner().invoke(main, ["calibrate", "--bridge", "onvif", "--port", "onvif://admin@127.0.0.1:9",
+                                       "--camera", "sim:generate", "--out", str(tmp_path / "c.json"),
+                                       "--yes"])
+    assert result.exit_code == 2 and "the camera's own" in result.output
+    assert not (tmp_path / "c.json").exists()
