@@ -52,7 +52,8 @@ class OnvifLinkCheck:
         probe = self._probe
         if probe is None or probe.finished.is_set():
             probe = self._probe = _Probe(self.link.status)  # type: ignore[attr-defined]
-        probe.finished.wait(timeout_s)
+        # no longer than the silence bound: a dead camera is reported DEAD_AFTER_S after the probe began
+        probe.finished.wait(max(0.0, min(timeout_s, DEAD_AFTER_S - (time.monotonic() - probe.started))))
         if probe.finished.is_set():
             error = probe.error
             if isinstance(error, (ConnectionLost, NoResponse)):

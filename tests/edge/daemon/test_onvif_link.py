@@ -14,6 +14,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "firmware_bridge"))
 from onvif_mock_fixture import PASSWORD, mock_camera, need_client, url
 from test_mount_link import Daemon as GrblDaemon
 
+from edge.daemon.errors import ServiceError
+
 
 class Daemon(GrblDaemon):
     """The Grbl tests' daemon (health, wait_health, stop), its mount factory opening the camera as
@@ -59,8 +61,9 @@ def test_a_camera_gone_is_seen_while_idle_and_reopened_by_itself_without_homing(
     assert body["mount_connected"] is False and "lost the link" in body["reason"]
     assert "stopped answering" in body["reason"] and "reconnects by itself" in body["fix"]
     assert "mount_lost" in [e["event"] for e in d.link_events()]
-    with pytest.raises(Exception, match=r"disconnected|lost"):
+    with pytest.raises(ServiceError) as refused:  # "not connected", with the last reason
         d.client.call("POST", "/v1/move", {"pan_deg": 5.0, "tilt_deg": 0.0, "zoom_units": 0.0})
+    assert refused.value.http_status == 503 and refused.value.code == "mount_unavailable"
     camera.start()  # back on the same port
     assert camera.port == port
     d.wait_health(200)
