@@ -15,7 +15,7 @@ from xml.sax.saxutils import escape, quoteattr
 from firmware_bridge.mock.onvif_soap import SoapFault, child, duration_s, number, text, utc_datetime_xml
 
 # The answers read the camera (`onvif_camera.MockOnvifCamera`: its `ptz`, `xaddr`, `services`, `utc_now`,
-# `has_ptz`, `rtsp_port`); typed loosely, as that module imports this one.
+# `has_ptz`, `rtsp_port`, `moving_reports`); typed loosely, as that module imports this one.
 MockOnvifCamera = Any
 SPACE = "http://www.onvif.org/ver10/tptz/"
 ABS_PT = SPACE + "PanTiltSpaces/PositionGenericSpace"
@@ -198,6 +198,7 @@ def get_status(cam: MockOnvifCamera, body: Any) -> str:
     _ptz_profile(body)
     x, y, z = cam.ptz.position()
     pan_tilt, zoom = cam.ptz.moving()
+    cam.moving_reports += int(pan_tilt or zoom)
     state = {True: "MOVING", False: "IDLE"}
     stamp = cam.utc_now().strftime("%Y-%m-%dT%H:%M:%SZ")
     return ("<tptz:GetStatusResponse><tptz:PTZStatus>"

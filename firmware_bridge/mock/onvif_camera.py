@@ -59,6 +59,7 @@ class MockOnvifCamera:
         self.has_ptz = has_ptz
         self.requests: list[str] = []  # operations answered (or refused), in order: for tests
         self.refused = 0  # requests refused for authentication
+        self.moving_reports = 0  # GetStatus answers that said MOVING
         self.port = port
         self.rtsp_port = _closed_port()
         self._server: _Server | None = None

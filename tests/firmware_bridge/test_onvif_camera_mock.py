@@ -107,10 +107,10 @@ def test_the_bridge_moves_the_optical_head_and_waits_for_the_move():
         pan, _tilt, mag = cam.ptz.physical_pose()
         assert pan == pytest.approx(35.0, abs=1e-4)  # the head's own 175 degrees per unit
         assert mag == pytest.approx(1 + 11 * 0.5**1.5)
-        statuses = cam.requests.count("GetStatus")
-        mount.move_to(-34.0, None, None)  # 0.4 units at 2 units/s: MOVING for 0.2 s, polled meanwhile
-        assert cam.requests.count("GetStatus") - statuses >= 3
-        assert cam.ptz.position()[0] == pytest.approx(-0.2, abs=1e-6)
+        reports = cam.moving_reports
+        mount.move_to(-136.0, None, None)  # 1 unit at 2 units/s: MOVING for 0.5 s, polled meanwhile
+        assert cam.moving_reports > reports  # the mount saw MOVING and waited on
+        assert cam.ptz.position()[0] == pytest.approx(-0.8, abs=1e-6) and not any(cam.ptz.moving())
         mount.close()
 
 
