@@ -41,7 +41,8 @@ MAX_RESIDUAL_PX = 1.5  # RMS of the rotation fit: above it the camera does not t
 @dataclass(frozen=True)
 class UnitScale:
     """What the stage measured: degrees per camera unit on pan and tilt (signed: negative where the
-    camera turns the other way), their standard errors, the focal length at the widest zoom (px), the
+    camera turns the other way), their standard errors (jackknife over the frame pairs, so the focal
+    length's error is in them), the focal length at the widest zoom (px), the
     rotation fit's RMS residual (px), and one sample per frame pair."""
 
     pan_deg_per_unit: float
@@ -222,11 +223,27 @@ def measure_onvif_units(ctx: Context, start: tuple[float, float] = (0.0, 0.0)) -
             f"{residual:.2f} px over {MAX_RESIDUAL_PX} px): keep the scene still and far (metres, not "
             f"centimetres) from the camera")
     slopes, samples = _slopes(pairs, focal)
+    sigma = _jackknife_sigma(pairs, width)
     ctx.progress(
         f"  focal length {focal:.1f} px at the widest zoom (rotation fit, residual {residual:.2f} px); "
-        f"pan {slopes['pan'][0]:.3f} deg/unit, tilt {slopes['tilt'][0]:.3f} deg/unit")
-    return UnitScale(slopes["pan"][0], slopes["tilt"][0], slopes["pan"][1], slopes["tilt"][1], focal,
+        f"pan {slopes['pan'][0]:.3f} ± {sigma['pan']:.3f} deg/unit, tilt {slopes['tilt'][0]:.3f} ± "
+        f"{sigma['tilt']:.3f} deg/unit")
+    return UnitScale(slopes["pan"][0], slopes["tilt"][0], sigma["pan"], sigma["tilt"], focal,
                      residual, tuple(samples))
+
+
+def _jackknife_sigma(pairs: list[_Pair], width: int) -> dict[str, float]:
+    """Standard errors of degrees per unit, the focal length's error included: the whole fit (focal
+    length, then slopes) repeated leaving out one pair at a time (the jackknife)."""
+    estimates: dict[str, list[float]] = {"pan": [], "tilt": []}
+    for i in range(len(pairs)):
+        rest = pairs[:i] + pairs[i + 1:]
+        slopes, _ = _slopes(rest, fit_focal(rest, width)[0])
+        for axis in estimates:
+            estimates[axis].append(slopes[axis][0])
+    n = len(pairs)
+    return {axis: float(math.sqrt((n - 1) / n * np.sum((np.array(v) - np.mean(v)) ** 2)))
+            for axis, v in estimates.items()}
 
 
 @dataclass(frozen=True)
