@@ -35,6 +35,7 @@ PAN_STEP_DEG = 12.0  # nominal degrees (the uncalibrated map): about a fifth of 
 TILT_STEP_DEG = 9.0
 WIDE_FRACTION = 0.25  # the second pass's steps: a quarter of the view (pairs up to half a view apart)
 MIN_MATCHES = 40
+STILL_PX = 1.0  # a step that moves the picture less than this turned nothing
 MAX_RESIDUAL_PX = 1.5  # RMS of the rotation fit: above it the camera does not turn about its centre
 
 
@@ -165,6 +166,12 @@ def _step_pairs(ctx: Context, axis: str, start: tuple[float, float], step: float
             raise CalibrationError(
                 f"onvif units: {axis} step of {u1 - u0:+.4f} camera units: {exc}; point the camera at a "
                 f"textured scene that fills the view at the widest zoom") from None
+        moved = float(np.median(np.linalg.norm(dst - src, axis=1)))
+        if moved < STILL_PX:
+            raise CalibrationError(
+                f"onvif units: the picture did not move ({moved:.2f} px) when the camera's {axis} moved "
+                f"{u1 - u0:+.4f} units: a digital PTZ (a crop, which turns nothing at the widest zoom) "
+                f"cannot be calibrated, or --camera is not this camera's picture")
         pairs.append(_Pair(axis, u1 - u0, src - centre, dst - centre))
     return pairs
 

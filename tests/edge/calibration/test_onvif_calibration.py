@@ -126,3 +126,22 @@ def test_a_virtual_camera_is_refused_for_an_onvif_calibration(tmp_path):
                                        "--yes"])
     assert result.exit_code == 2 and "the camera's own" in result.output
     assert not (tmp_path / "c.json").exists()
+
+
+def test_a_picture_that_does_not_turn_is_a_clear_error():
+    """A digital PTZ at its widest zoom (ipycam's kind) or a picture from elsewhere: the head moves, the
+    picture does not; nothing is written (no 0 degrees per unit)."""
+    need_client()
+    from edge.calibration.onvif_units import measure_onvif_units
+    from edge.calibration.stage import CalibrationError, Context, Settings
+    from edge.camera.snapshot import SnapshotCamera
+    from firmware_bridge import open_mount
+
+    with mock_camera() as cam:
+        still = cam.picture(0.0, 0.0, 1.0)
+        cam.picture = lambda pan, tilt, magnification: still
+        mount = open_mount(url(cam), bridge="onvif", password=PASSWORD)
+        snapshots = SnapshotCamera(mount.link.snapshot_uri(), "admin", PASSWORD)
+        with pytest.raises(CalibrationError, match=r"the picture did not move .* digital PTZ"):
+            measure_onvif_units(Context(mount, lambda: snapshots.read_fresh().image, Settings()))
+        mount.close()
