@@ -46,18 +46,21 @@ DEFAULT_EXE = "/tmp/grblpeer/grbl/grbl/sim/grbl_sim.exe"
 PEER_SETTINGS = {22: 1, 20: 1, 21: 0, 23: 4, 130: 360, 131: 180, 132: 1000}
 FAST_RATES = {110: 2000, 111: 2000, 112: 4000, 120: 200, 121: 200, 122: 400, 25: 1500, 24: 300}
 LIMITS = {"pan_deg": (-170.0, 170.0), "tilt_deg": (-45.0, 45.0), "zoom_units": (0.0, 900.0)}
+# --switch-faults: the far pan switch 5 degrees inside the soft limits (a switch mounted too far in, or
+# debris at the end stop) and hard limits on, so a move to SWITCH_TRIP_PAN trips it
+SWITCH_LAYOUT, SWITCH_TRIP_PAN = "-165,180", -168.0
 
 
 class Peer:
     """The board (grbl_sim behind socat) and the cable (a socat relay to `port`)."""
 
-    def __init__(self, exe: str, work: Path):
-        self.exe, self.work = exe, work
+    def __init__(self, exe: str, work: Path, switch: str = "-178,180"):
+        self.exe, self.work, self.switch = exe, work, switch
         self.board_link, self.port = str(work / "board"), str(work / "ttyGRBL")
         self.board = self.cable = None
 
     def power_on(self) -> None:
-        env = {**os.environ, "GRBL_SIM_SWITCH": "-178,180"}
+        env = {**os.environ, "GRBL_SIM_SWITCH": self.switch}
         self.board = subprocess.Popen(
             ["nice", "-n", "19", "socat", f"pty,raw,echo=0,link={self.board_link}",
              f"EXEC:'{self.exe} -n -b /dev/null',pty,raw,echo=0"], cwd=self.work, env=env,
@@ -86,6 +89,20 @@ class Peer:
         pid = self.board.pid
         children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
         return int(children[0])
+
+    def mechanics(self) -> tuple[float, str]:
+        """The simulated pan axis' physical position (X) and the pressed pins, from the simulator's
+        SIGUSR2 report on its stderr."""
+        err = self.work / "board.err"
+        size = err.stat().st_size if err.exists() else 0
+        os.kill(self.firmware_pid(), signal.SIGUSR2)
+        for _ in range(40):
+            time.sleep(0.05)
+            text = err.read_bytes()[size:].decode(errors="replace")
+            found = re.search(r"position X (-?[\d.]+) .* limit pins (\S+)", text)
+            if found:
+                return float(found.group(1)), found.group(2)
+        raise TimeoutError("no SIGUSR2 report from grbl_sim")
 
 
 def stop(proc, sig=signal.SIGTERM) -> None:
@@ -141,9 +158,10 @@ def configure_board(port: str, settings: dict[int, float]) -> None:
 class Daemon:
     """`eyevla-edge run` in a subprocess; HTTP helpers."""
 
-    def __init__(self, peer: Peer, work: Path, api_port: int):
+    def __init__(self, peer: Peer, work: Path, api_port: int, extra: tuple[str, ...] = ()):
         self.peer, self.work, self.api = peer, work, f"http://127.0.0.1:{api_port}"
         self.api_port, self.proc, self.starts = api_port, None, 0
+        self.extra = list(extra)  # more `run` options (bench/modbus_link_soak.py: --bridge modbus)
 
     def start(self) -> None:
         self.starts += 1
@@ -152,7 +170,8 @@ class Daemon:
         self.proc = subprocess.Popen(
             ["nice", "-n", "19", sys.executable, "-m", "edge.cli", "run", "--port", self.peer.port,
              "--camera", "sim:generate?seed=1", "--bundle", "reference", "--listen",
-             f"127.0.0.1:{self.api_port}", "--config", "/dev/null", "--settle-ms", "0", "--threads", "1"],
+             f"127.0.0.1:{self.api_port}", "--config", "/dev/null", "--settle-ms", "0", "--threads", "1",
+             *self.extra],
             cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
 
     def signal(self, sig) -> float:
@@ -196,6 +215,7 @@ class Monitor(threading.Thread):
     def __init__(self, daemon: Daemon):
         super().__init__(daemon=True)
         self.d, self.running = daemon, True
+        self.homing_requested = False  # the bench's POST /v1/home runs: its back-off jog moves unhomed
         self.samples = self.outside = self.unhomed_moves = 0
         self.notes: list[str] = []
         self._last = None
@@ -208,7 +228,7 @@ class Monitor(threading.Thread):
                 self.samples += 1
                 pose, stage = mount["pose"], st.get("stage")
                 homed = all(mount.get("homed", {}).values())
-                settled = stage == "ready" and mount.get("state") != "Home"
+                settled = stage == "ready" and mount.get("state") != "Home" and not self.homing_requested
                 if settled and homed and any(not lo - 1e-3 <= pose[k] <= hi + 1e-3
                                              for k, (lo, hi) in LIMITS.items()):
                     self.outside += 1
@@ -319,13 +339,87 @@ def scenario_backoff_jog(peer: Peer, d: Daemon) -> dict:
     return {"journal_had_entry": bool(data), "ready_after_s": round(up_s, 1), "$20_restored": restored}
 
 
-def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float) -> dict:
+def _cli_sampling(peer: Peer, d: Daemon, args: list[str], kill_after_s: float | None = None,
+                  ) -> tuple[int, str, float]:
+    """Run `eyevla-edge ARGS --port PORT` (the daemon's state directory: its journal and proof) while
+    sampling the simulator's pan position; SIGKILL it after `kill_after_s`. (rc, output, lowest X)."""
+    env = {**os.environ, "STATE_DIRECTORY": str(d.work / "state")}
+    command = ["nice", "-n", "19", sys.executable, "-m", "edge.cli", *args, "--port", peer.port]
+    proc = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    t0, lowest = time.monotonic(), peer.mechanics()[0]
+    while proc.poll() is None and time.monotonic() - t0 < 600:
+        lowest = min(lowest, peer.mechanics()[0])
+        if kill_after_s is not None and time.monotonic() - t0 >= kill_after_s:
+            proc.kill()
+        time.sleep(0.2)
+    out = proc.communicate()[0].decode(errors="replace")
+    return proc.returncode, out, min(lowest, peer.mechanics()[0])
+
+
+def scenario_switch_loop(peer: Peer, d: Daemon, rng: random.Random, rounds: int = 3) -> dict:
+    """The last round's loop, on hard limits: `move --home` into the far switch (ALARM:1), a `home`
+    SIGKILLed while it backs off the switch, a new `home`; `rounds` times, then the daemon again. No
+    creep: every trip stops at the switch and no `$H` on the pressed switch (ALARM:8, a pull-off further
+    into it) drives the axis lower; the hard limits ($21=1) are on again after each round."""
+    d.signal(signal.SIGTERM)
+    rows = []
+    for _ in range(rounds):
+        rc, out, low_trip = _cli_sampling(peer, d, ["move", "--home", "--pan", str(SWITCH_TRIP_PAN)])
+        x_trip, pins = peer.mechanics()
+        kill_after = rng.uniform(1.5, 4.0)
+        _, _, low_killed = _cli_sampling(peer, d, ["home"], kill_after_s=kill_after)
+        t0 = time.monotonic()
+        rc_home, out_home, low_home = _cli_sampling(peer, d, ["home"])
+        settings = raw_lines(peer.port, ["$$"])
+        rows.append({"trip_alarm_1": rc != 0 and "ALARM:1" in out, "stopped_at_x": x_trip, "pins": pins,
+                     "killed_after_s": round(kill_after, 1), "new_home_rc": rc_home,
+                     "new_home_s": round(time.monotonic() - t0, 1), "alarm_8": "ALARM:8" in out + out_home,
+                     "lowest_x": min(low_trip, low_killed, low_home), "x_after": peer.mechanics()[0],
+                     "$21=1": "$21=1" in settings})
+        if rc_home != 0:
+            rows[-1]["home_output"] = out_home[-300:]
+    d.start()
+    d.wait_health(200, 300)
+    lows = [r["lowest_x"] for r in rows]
+    return {"rounds": rows, "all_homed": all(r["new_home_rc"] == 0 for r in rows),
+            "lowest_x_each_round": lows, "creep": max(lows) - min(lows) > 0.01}
+
+
+def trip_switch(peer: Peer, d: Daemon, mon: Monitor) -> dict:
+    """A move beyond the far pan switch (`--switch-faults` puts it at -165, inside the soft limits, with
+    hard limits on): the daemon must report the ALARM, refuse the next move with a fix, and recover by
+    the homing its fix names (POST /v1/home: a back-off from the switch, then the cycle)."""
+    t0 = time.monotonic()
+    code, body = d.post("/v1/move", {"pan_deg": SWITCH_TRIP_PAN})
+    mount = d.get("/v1/status")[1].get("mount") or {}
+    x, pins = peer.mechanics()
+    refused, why = d.post("/v1/move", {"pan_deg": 0.0})
+    mon.homing_requested = True
+    try:
+        homed, _ = d.post("/v1/home", {}, timeout=300)
+    finally:
+        mon.homing_requested = False
+    x_after, _ = peer.mechanics()
+    alarm = code == 502 and body.get("error") == "alarm" and "ALARM:1" in body.get("message", "")
+    return {"alarm_502": alarm,
+            "status_alarm": mount.get("state") == "Alarm" or "ALARM" in str(mount.get("alarm")),
+            "stopped_at_x": x, "pins": pins,
+            "next_move_refused_with_fix": refused == 409 and "/v1/home" in why.get("fix", ""),
+            "home_200": homed == 200, "x_after_home": x_after, "took_s": time.monotonic() - t0}
+
+
+def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float, switch: bool = False) -> dict:
     """`n` random faults between looks and moves; after each, the daemon must notice (cable, reset:
     /healthz 503 within 2 s) and be healthy again within its bound: cable 10 s; reset this re-homing's
     own time + 10 s; SIGKILL/SIGTERM the first start-up's time + 10 s (a new process, no homing when the
-    proof holds)."""
-    counts = {k: 0 for k in ("looks", "looks_ok", "moves", "moves_ok", "cable", "reset", "sigkill", "sigterm",
+    proof holds); `switch` (with --switch-faults): a tripped far switch, reported as an ALARM and
+    recovered by POST /v1/home within the start-up's time + 10 s."""
+    kinds = ["cable", "reset", "sigkill", "sigterm"] + (["switch"] if switch else [])
+    counts = {k: 0 for k in ("looks", "looks_ok", "moves", "moves_ok", *kinds,
                              "noticed_within_2_s", "recoveries", "late_recoveries", "failed_recoveries")}
+    counts.update({k: 0 for k in ("switch_alarm_reported", "switch_move_refused_with_fix",
+                                  "switch_rehomed")} if switch else {})
+    trip_x: list[float] = []
     worst: dict[str, float] = {}
     worst_notice = 0.0
     mon = Monitor(d)
@@ -340,9 +434,15 @@ def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float) -> d
             target = {"pan_deg": rng.uniform(-150, 150), "tilt_deg": rng.uniform(-40, 40)}
             code, _ = d.post("/v1/move", target)
             counts["moves_ok"] += code == 200
-            fault = rng.choice(["cable", "reset", "sigkill", "sigterm"])
+            fault = rng.choice(kinds)
             counts[fault] += 1
-            if fault in ("cable", "reset"):
+            if fault == "switch":
+                trip = trip_switch(peer, d, mon)
+                counts["switch_alarm_reported"] += trip["alarm_502"] and trip["status_alarm"]
+                counts["switch_move_refused_with_fix"] += trip["next_move_refused_with_fix"]
+                counts["switch_rehomed"] += trip["home_200"]
+                trip_x.append(trip["stopped_at_x"])
+            elif fault in ("cable", "reset"):
                 peer.unplug()
                 try:
                     noticed = d.wait_health(503, 10)
@@ -372,6 +472,8 @@ def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float) -> d
             if fault == "reset":
                 cycles = re.findall(r"event=homed ms=([\d.]+)", d.log_text())
                 bound = (float(cycles[-1]) / 1000 if cycles else ready_s) + 10
+            elif fault == "switch":
+                took, bound = trip["took_s"] + took, ready_s + 10
             else:
                 bound = 10.0 if fault == "cable" else ready_s + 10
             counts["recoveries"] += 1
@@ -381,6 +483,7 @@ def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float) -> d
         mon.running = False
         mon.join()
     return {**counts, "worst_notice_s": round(worst_notice, 2), "worst_recovery_s": worst,
+            **({"switch_stopped_at_x": trip_x} if switch else {}),
             "status_samples": mon.samples, "outside_limits": mon.outside,
             "moves_while_unhomed": mon.unhomed_moves, "notes": mon.notes[:5]}
 
@@ -392,8 +495,11 @@ def main() -> int:
     ap.add_argument("--fast-rates", action="store_true", help="faster $110-$122, $24, $25 than the factory's")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-scenarios", action="store_true")
-    ap.add_argument("--only", nargs="+", choices=["pull", "hang", "power", "moving", "jog"],
+    ap.add_argument("--only", nargs="+", choices=["pull", "hang", "power", "moving", "jog", "switchloop"],
                     help="run these scenarios only")
+    ap.add_argument("--switch-faults", action="store_true",
+                    help=f"the far pan switch at {SWITCH_LAYOUT.split(',')[0]} (inside the soft limits) and "
+                         "$21=1: the soak trips it, and the switchloop scenario runs")
     args = ap.parse_args()
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # clean up the peer and the daemon
     if not os.access(args.exe, os.X_OK) or shutil.which("socat") is None:
@@ -401,7 +507,7 @@ def main() -> int:
         return 2
     work = Path(tempfile.mkdtemp(prefix="grbl-peer-link-"))
     (work / "state").mkdir()
-    peer = Peer(args.exe, work)
+    peer = Peer(args.exe, work, SWITCH_LAYOUT if args.switch_faults else "-178,180")
     import socket
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -410,7 +516,8 @@ def main() -> int:
     try:
         peer.power_on()
         peer.plug()
-        settings = {**PEER_SETTINGS, **(FAST_RATES if args.fast_rates else {})}
+        settings = {**PEER_SETTINGS, **(FAST_RATES if args.fast_rates else {}),
+                    **({21: 1} if args.switch_faults else {})}
         configure_board(peer.port, settings)
         peer.unplug()
         peer.power_off()  # power-up with $22=1: the alarm lock, as a board that must home
@@ -427,13 +534,16 @@ def main() -> int:
                        lambda: scenario_start_while_moving(peer, d)),
             "jog": ("start while a killed process's back-off jog runs",
                     lambda: scenario_backoff_jog(peer, d)),
+            "switchloop": ("far-switch trip, SIGKILL mid back-off, new home (x3)",
+                           lambda: scenario_switch_loop(peer, d, random.Random(args.seed))),
         }
-        for name in [] if args.skip_scenarios else (args.only or list(scenarios)):
+        default = [k for k in scenarios if k != "switchloop" or args.switch_faults]
+        for name in [] if args.skip_scenarios else (args.only or default):
             title, run = scenarios[name]
             print(f"{title}: {run()}", flush=True)
         if args.soak:
-            print(f"soak ({args.soak} faults, seed {args.seed}): "
-                  f"{soak(peer, d, args.soak, random.Random(args.seed), start['ready_s'])}")
+            result = soak(peer, d, args.soak, random.Random(args.seed), start["ready_s"], args.switch_faults)
+            print(f"soak ({args.soak} faults, seed {args.seed}): {result}")
     finally:
         d.signal(signal.SIGTERM)
         peer.close()

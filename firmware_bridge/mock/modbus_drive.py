@@ -84,6 +84,8 @@ class DriveSim:
         self._scheduled: list[tuple[float, int]] = []  # (monotonic time, alarm code)
         self._on_next_move: list[tuple[float, int]] = []  # (s after the next move starts, code)
         self.commands: list[str] = []  # every motion command received, for tests
+        # every PR0 move: (its physical target in mount units, whether the drive was homed), for soaks
+        self.move_log: list[tuple[float, bool]] = []
         self._power_up()
         self.reset_extremes()
 
@@ -297,6 +299,8 @@ class DriveSim:
                 self.command_done = self.path_done = True
                 return False
             self.commands.append(f"move {position}")
+            self.move_log.append((self.drive.home_units + (self.zero + position) / self.drive.pulses_per_unit,
+                                  self.homing_done))
             self._start("move", self.zero + position)
             for after_s, code in self._on_next_move:
                 self._scheduled.append((self._plan_t0 + after_s, code))

@@ -15,7 +15,12 @@ Fault injection for tests: `inject_alarm(axis, code, after_s, on_next_move=)`, `
 `set_stalled(axis)` (the motor stops turning; the closed-loop drive raises a following-error
 alarm), `refuse_homing(axis)` (switch never found), `response_delay_s` (replies come late: client
 timeouts), `trigger_lag_s` (a drive slow to start after a trigger), `power_cycle(axis)` (homing
-lost) and `disconnect()` (the server goes away: TCP connections close, the pty closes).
+lost), `mute` (every drive stays silent, the link itself up: drives rebooting after a reset) and
+`disconnect()` (the server goes away: TCP connections close, the pty closes).
+
+`link=` (RTU): the URL is a symlink to the client's pty, as a udev by-id link names a USB adapter. The
+link goes with `stop()` and comes back with the next `start()`, pointing at that start's new pty (a
+pulled and replugged adapter, under a new /dev/pts node), while the drives keep their state.
 
 `physical_pose()` is what the optics see, in mount units; `firmware_pose()` what the drives report.
 """
@@ -23,12 +28,14 @@ lost) and `disconnect()` (the server goes away: TCP connections close, the pty c
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import select
 import threading
 import time
 import tty
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 from firmware_bridge.mock.modbus_drive import FOLLOWING_ALARM, LIMIT_ALARM, DriveSim
@@ -55,7 +62,8 @@ class DriveSimulator:
     start_units: the physical pose at power-up per axis (mount units; default 0 for every axis);
     pulloff_units: how far homing backs off the switch; stall_alarm_s: how long a stalled motor
     runs before the following-error alarm; response_delay_s: added to every reply; trigger_lag_s:
-    how long a drive keeps its old status bits and stands still after a move or homing trigger.
+    how long a drive keeps its old status bits and stands still after a move or homing trigger;
+    link: (RTU) a symlink to the client's pty, re-pointed at each start's pty (the URL then is the link).
     """
 
     baudrate = 115200
@@ -70,8 +78,10 @@ class DriveSimulator:
         stall_alarm_s: float = 0.1,
         response_delay_s: float = 0.0,
         trigger_lag_s: float = 0.0,
+        link: str | os.PathLike[str] | None = None,
     ) -> None:
         self.profile = profile or load_profile()
+        self.link = Path(link) if link else None
         self.axes_config = dict(axes or self.profile.axes)
         start = dict(start_units or {})
         self.drives: dict[str, DriveSim] = {
@@ -86,6 +96,7 @@ class DriveSimulator:
             for axis in AXES
         }
         self.response_delay_s = response_delay_s
+        self.mute = False  # no drive answers (the client times out); the server and the link stay up
         self.requests = 0  # Modbus requests served, for tests
         self.writes = 0  # of which register writes (function 6 or 16)
         self.url = ""
@@ -170,6 +181,8 @@ class DriveSimulator:
         from pymodbus.constants import ExcCodes
 
         self.requests += 1
+        if self.mute:
+            await _absent_slave()
         if self.response_delay_s:
             await asyncio.sleep(self.response_delay_s)
         drive = self._by_slave[slave]
@@ -262,6 +275,10 @@ class DriveSimulator:
             )
             await server.serve_forever(background=True)
             self.url = self._relay.client_path
+            if self.link is not None:
+                self._remove_link()
+                self.link.symlink_to(self.url)
+                self.url = str(self.link)
         self._server = server
         ready.set()
         await server.serving
@@ -277,7 +294,13 @@ class DriveSimulator:
             self._thread.join(2.0)
         if self._relay is not None:
             self._relay.close()
+            self._remove_link()
         self._server = self._thread = self._relay = None
+
+    def _remove_link(self) -> None:
+        if self.link is not None:
+            with contextlib.suppress(FileNotFoundError):
+                self.link.unlink()
 
     def disconnect(self) -> None:
         """A sudden disconnect: the server stops, connections and the pty close mid-whatever."""

@@ -97,9 +97,13 @@ class DriveBus:
         self.timeout_s = timeout_s
         self.retries = max(0, int(retries))
         self._stale = False  # a request timed out: resynchronise before the next one
+        self._closed = False
+        self.last_reply = time.monotonic()  # when a drive last answered (an exception reply counts)
 
     def connect(self) -> None:
         """Open the link; ConnectionLost (naming the port and the fix) when it cannot be opened."""
+        self._closed = False
+        self.last_reply = time.monotonic()
         if not self._client.connect():
             if self.transport == "rtu" and port_holders(self.url):  # pymodbus opens RTU ports exclusively
                 raise PortBusy(f"cannot open Modbus link: {busy_message(self.url)}", port=self.url)
@@ -114,8 +118,11 @@ class DriveBus:
             raise ConnectionLost(f"cannot open Modbus link {self.describe}: {hint}", port=self.url)
 
     def close(self) -> None:
-        """Close the link (idempotent)."""
+        """Close the link (idempotent). Later requests raise ConnectionLost: pymodbus would reopen the
+        port for them, and a closed mount's reader (a status request racing the close) would then hold
+        an RTU port's exclusive lock against the mount that replaces it."""
         with self._lock:
+            self._closed = True
             self._client.close()
 
     def _resync(self) -> None:
@@ -134,11 +141,16 @@ class DriveBus:
             port.reset_input_buffer()
         self._stale = False
 
-    def _call(self, what: str, slave: int, fn: Any, *args: Any, **kwargs: Any) -> Any:
+    def _call(self, what: str, slave: int, fn: Any, *args: Any, retries: int | None = None,
+              **kwargs: Any) -> Any:
         from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
 
+        retries = self.retries if retries is None else retries
         with self._lock:
-            for attempt in range(self.retries + 1):
+            if self._closed:
+                raise ConnectionLost(f"Modbus link {self.describe} is closed (while {what}, slave {slave})",
+                                     port=self.url)
+            for attempt in range(retries + 1):
                 if self._stale:
                     self._resync()
                 try:
@@ -152,7 +164,7 @@ class DriveBus:
                     ) from None
                 except ModbusIOException:
                     self._stale = True  # and retry, bounded, after resynchronising
-                    if attempt == self.retries:
+                    if attempt == retries:
                         raise MountTimeout(
                             f"no reply from Modbus slave {slave} on {self.describe} within "
                             f"{self.timeout_s:g} s ({attempt + 1} tries) while {what}: "
@@ -163,6 +175,7 @@ class DriveBus:
                     raise ConnectionLost(
                         f"Modbus link {self.describe} failed while {what}: {exc}", port=self.url
                     ) from None
+            self.last_reply = time.monotonic()
         if reply.isError():
             code = getattr(reply, "exception_code", None)
             text = MODBUS_EXCEPTIONS.get(code, "error reply")
@@ -175,8 +188,9 @@ class DriveBus:
             )
         return reply
 
-    def read(self, slave: int, reg: Reg, count: int = 1) -> list[int]:
-        """Read `count` holding registers starting at a named register."""
+    def read(self, slave: int, reg: Reg, count: int = 1, *, retries: int | None = None) -> list[int]:
+        """Read `count` holding registers starting at a named register (`retries`: this once, not the
+        bus's own number)."""
         address = self.profile.address(reg)
         reply = self._call(
             f"reading {reg.value} ({address:#06x})",
@@ -184,6 +198,7 @@ class DriveBus:
             self._client.read_holding_registers,
             address,
             count=count,
+            retries=retries,
         )
         if len(reply.registers) != count:
             raise FirmwareError(

@@ -52,8 +52,10 @@ class ModbusMount(ModbusLinkCheck, ModbusTiming, Mount):
         self.simulator = simulator  # the mock.DriveSimulator behind sim://, else None
         self._pending: dict[str, int] = {}  # axis -> target counter (pulses) of a triggered move
         self._homing = False
+        self._homing_epoch = 0  # counts homing starts and ends
         self._last_alarm: str | None = None
         self._link_lost = False
+        self._reset_axes: set[str] = set()  # drives seen reset (homing lost, no alarm): see check_link
         self._closed = False
         self._check_limits_fit(self.limits)
 
@@ -132,6 +134,7 @@ class ModbusMount(ModbusLinkCheck, ModbusTiming, Mount):
     def status(self) -> MountStatus:
         """A fresh snapshot; a lost link gives DISCONNECTED, no reply UNKNOWN, both with pose None."""
         try:
+            epoch = self._proof_epoch()
             statuses = self._read_statuses(AXES)
             if self._link_lost:
                 self._adopt_drive_homing()
@@ -142,6 +145,7 @@ class ModbusMount(ModbusLinkCheck, ModbusTiming, Mount):
                     alarms.append(f"{axis}: {self.profile.alarm_text(code)}")
                     self._homed[axis] = False  # an alarm may have lost steps
                 elif not self.profile.has(word, StatusBit.HOMING_DONE):
+                    self._note_lost_proof(axis, epoch)  # a reset: the link probe reports it
                     self._homed[axis] = False
             pose = self.position()
         except ConnectionLost as exc:
@@ -202,6 +206,7 @@ class ModbusMount(ModbusLinkCheck, ModbusTiming, Mount):
                 fresh.add(axis)
         self._last_alarm = None
         self._homing = True
+        self._homing_epoch += 1  # readers that began before this ignore what they read (see link_check)
         try:
             for axis in axes:
                 drive = self.axes[axis]
@@ -221,6 +226,7 @@ class ModbusMount(ModbusLinkCheck, ModbusTiming, Mount):
             raise
         finally:
             self._homing = False
+            self._homing_epoch += 1
 
     def _wait_homed(self, axes: list[str], timeout: float, fresh: set[str]) -> None:
         """Poll until each axis reports HOMING_DONE and stands still. A drive homed before may still
@@ -264,6 +270,7 @@ class ModbusMount(ModbusLinkCheck, ModbusTiming, Mount):
     def _move_to_checked(self, target: Pose, moving: list[str]) -> None:
         p = self.profile
         # Re-check the drives before sending anything: alarms and lost homing (drive power cycle).
+        epoch = self._proof_epoch()
         statuses = self._read_statuses(moving)
         for axis, word in statuses.items():
             if p.has(word, StatusBit.FAULT):
@@ -278,6 +285,7 @@ class ModbusMount(ModbusLinkCheck, ModbusTiming, Mount):
         lost = [a for a, w in statuses.items() if not p.has(w, StatusBit.HOMING_DONE)]
         if lost:
             for axis in lost:
+                self._note_lost_proof(axis, epoch)
                 self._homed[axis] = False
             raise NotHomedError(lost, port=self.port)
         frames = {axis: self._pr0_frame(axis, target.value(axis)) for axis in moving}

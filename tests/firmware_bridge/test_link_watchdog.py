@@ -4,6 +4,7 @@ board that stops answering), and a board found still moving is waited for at con
 
 from __future__ import annotations
 
+import threading
 import time
 
 import pytest
@@ -119,3 +120,28 @@ def test_a_modbus_link_that_goes_away_is_seen_without_a_request(transport):
             time.sleep(0.05)
         assert reason is not None and "lost the link" in reason
         assert not any(m.homed.values())
+
+
+def test_a_modbus_drive_reset_while_the_link_stays_up_is_reported():
+    from firmware_bridge import open_mount
+
+    with open_mount("sim://?fast=1", bridge="modbus", timeout_s=0.3, retries=0) as m:
+        m.home(timeout=20)
+        assert m.check_link() is None  # homed, answering: alive
+        m.simulator.power_cycle("tilt")
+        reason = m.check_link()
+        assert reason is not None and "tilt (slave 2)" in reason and "was reset" in reason
+        assert not any(m.homed.values())
+
+
+def test_modbus_homing_is_not_taken_for_a_reset():
+    from firmware_bridge import open_mount
+
+    with open_mount("sim://?fast=1", bridge="modbus", timeout_s=1.0, retries=1) as m:
+        m.home(timeout=20)
+        seen: list[str | None] = []
+        watch = threading.Thread(target=lambda: [seen.append(m.check_link()) for _ in range(100)])
+        watch.start()
+        m.home(timeout=20)  # homing again clears HOMING_DONE while the probe runs beside it
+        watch.join()
+        assert seen and not any(seen) and all(m.homed.values())

@@ -23,12 +23,13 @@ FAST = dict(status_timeout_s=0.05, reply_timeout_s=1.0, poll_s=0.005)
 
 
 class Daemon:
-    """A Service + ApiServer on the board behind `link`, opened by that path as `run --port` does."""
+    """A Service + ApiServer on the board behind `link`, opened by that path as `run --port` does
+    (`opener`: how; a Grbl board by default)."""
 
-    def __init__(self, link: str, **config):
+    def __init__(self, link: str, opener=None, **config):
         self.config = EdgeConfig(**{**dict(port=link, listen="127.0.0.1:0", settle_ms=0, deadline_s=10,
                                            move_timeout_s=5, park=False), **config})
-        self.svc = Service(self.config, lambda: GrblMount.open(link, **FAST),
+        self.svc = Service(self.config, opener or (lambda: GrblMount.open(link, **FAST)),
                            lambda: np.zeros((8, 8, 3), np.uint8), runtime=None)
         self.svc.start(home="auto", warm=False)
         self.server = ApiServer(self.svc, self.config)
@@ -220,3 +221,77 @@ def test_a_modbus_server_stopped_and_restarted_is_reconnected_with_the_drives_st
     finally:
         svc.shutdown()
         sim.stop()
+
+
+@pytest.fixture
+def rtu_rig(tmp_path):
+    """Fast simulated drives serving Modbus RTU on a pty behind a by-id style link, and a daemon on it."""
+    from firmware_bridge import open_mount
+    from firmware_bridge.connect import _fast
+    from firmware_bridge.mock.modbus_server import DriveSimulator
+    from firmware_bridge.modbus.profile import load_profile, merge_axes
+
+    profile = load_profile(None)
+    sim = DriveSimulator(profile, {a: _fast(d) for a, d in merge_axes(profile, {}).items()},
+                         link=tmp_path / "usb-drives-if00")
+    url = sim.start("rtu")
+    try:
+        # 1 s and a retry: a loaded CI host must not make a timeout of the in-process server a fault
+        d = Daemon(url, lambda: open_mount(url, bridge="modbus", timeout_s=1.0, retries=1), bridge="modbus")
+        try:
+            yield sim, d
+        finally:
+            d.stop()
+    finally:
+        sim.stop()
+
+
+@pytest.mark.parametrize("power_cycled", [False, True], ids=["drives-kept-power", "drives-power-cycled"])
+def test_a_modbus_rtu_adapter_back_under_a_new_pty_is_reopened_by_its_link(rtu_rig, power_cycled):
+    sim, d = rtu_rig
+    assert d.health()[0] == 200 and all(d.svc.mount.homed.values())
+    link, node = sim.url, os.path.realpath(sim.url)
+    held = os.open(node, os.O_RDWR | os.O_NOCTTY)  # keeps the old node allocated: it comes back under another
+    sim.stop()  # the adapter is pulled: its pty hangs up and the link goes
+    body = d.wait_health(503)
+    assert body["mount_connected"] is False and "lost the link" in body["reason"]
+    assert "reconnects by itself" in body["fix"]
+    code, _, raw = d.client.request("POST", "/v1/move", body={"pan_deg": 5})
+    assert code == 503 and "reconnects by itself" in json.loads(raw)["fix"]
+    if power_cycled:
+        sim.power_cycle()  # the drives lost power too: their HOMING_DONE bits are gone
+    try:
+        assert sim.start("rtu") == link and os.path.realpath(link) != node
+        d.wait_health(200)
+    finally:
+        os.close(held)
+    events = d.events()
+    after = events[len(events) - 1 - events[::-1].index("mount_reconnected"):]
+    if power_cycled:
+        assert "homed" in after and "homing_proof_kept" not in after
+    else:
+        assert "homing_proof_kept" in after and "homing" not in after
+    assert all(d.svc.mount.homed.values())
+    assert d.client.call("POST", "/v1/move", {"pan_deg": 5})["pose"]["pan_deg"] == pytest.approx(5.0, abs=0.1)
+
+
+@pytest.mark.parametrize("silent", [False, True], ids=["blip", "reboot-silence"])
+def test_a_modbus_drive_reset_with_the_link_up_is_homed_again_by_the_daemon(rtu_rig, silent):
+    sim, d = rtu_rig
+    homed_before = d.events().count("homed")
+    if silent:  # the drives reboot: silent past the probe's bound, then up again unhomed
+        sim.mute = True
+        assert "no answer" in d.wait_health(503)["reason"]
+        sim.power_cycle()
+        sim.mute = False
+    else:  # a power blip shorter than any timeout: only the HOMING_DONE bits tell
+        sim.power_cycle()
+    end = time.monotonic() + 20
+    while d.events().count("homed") == homed_before and time.monotonic() < end:
+        time.sleep(0.05)
+    d.wait_health(200)
+    lost = [e for e in d.client.call("GET", "/v1/status")["link"]["events"] if e["event"] == "mount_lost"]
+    assert lost and ("no answer" if silent else "was reset") in lost[-1]["reason"]
+    assert d.events().count("homed") == homed_before + 1 and all(d.svc.mount.homed.values())
+    pose = d.client.call("POST", "/v1/move", {"pan_deg": -5})["pose"]
+    assert pose["pan_deg"] == pytest.approx(-5.0, abs=0.1)
