@@ -19,7 +19,7 @@ import time
 from typing import Any
 
 from edge.daemon.logs import log_event, pose_text
-from firmware_bridge import Mount, MountError
+from firmware_bridge import ConnectionLost, Mount, MountError
 from firmware_bridge.watchdog import Backoff, LinkWatchdog
 
 STARTING = ("opening", "homing", "warming")
@@ -150,6 +150,11 @@ class MountLink:
             with self.vouching(deadline):
                 pose = mount.home(timeout=deadline)
             pose = self._to_home_pose(mount) or pose
+        except ConnectionLost as exc:  # the link failed under the cycle: lost again, the loop retries
+            self.link_event("rehome_failed", level="error", error=str(exc))
+            if self._mount is mount:
+                self._mark_lost(str(exc))
+            return
         except MountError as exc:
             self.link_event("rehome_failed", level="error", error=str(exc))
             return

@@ -4,7 +4,6 @@ board that stops answering), and a board found still moving is waited for at con
 
 from __future__ import annotations
 
-import threading
 import time
 
 import pytest
@@ -134,14 +133,18 @@ def test_a_modbus_drive_reset_while_the_link_stays_up_is_reported():
         assert not any(m.homed.values())
 
 
-def test_modbus_homing_is_not_taken_for_a_reset():
-    from firmware_bridge import open_mount
+def test_a_closed_modbus_rtu_mount_never_reopens_its_port():
+    """A request racing the close (a /v1/status read while the watchdog closes a dead mount) must not
+    reopen the port: pymodbus would, and its exclusive lock would refuse the mount that replaces it."""
+    from firmware_bridge import ConnectionLost, open_mount
+    from firmware_bridge.mock.modbus_server import DriveSimulator
+    from firmware_bridge.modbus.profile import Reg
 
-    with open_mount("sim://?fast=1", bridge="modbus", timeout_s=1.0, retries=1) as m:
-        m.home(timeout=20)
-        seen: list[str | None] = []
-        watch = threading.Thread(target=lambda: [seen.append(m.check_link()) for _ in range(100)])
-        watch.start()
-        m.home(timeout=20)  # homing again clears HOMING_DONE while the probe runs beside it
-        watch.join()
-        assert seen and not any(seen) and all(m.homed.values())
+    with DriveSimulator() as sim:
+        url = sim.start("rtu")
+        old = open_mount(url, bridge="modbus", timeout_s=1.0)
+        old.close()
+        with pytest.raises(ConnectionLost, match="closed"):
+            old.bus.read(1, Reg.MOTION_STATUS)
+        with open_mount(url, bridge="modbus", timeout_s=1.0) as new:
+            assert new.check_link() is None

@@ -295,3 +295,35 @@ def test_a_modbus_drive_reset_with_the_link_up_is_homed_again_by_the_daemon(rtu_
     assert d.events().count("homed") == homed_before + 1 and all(d.svc.mount.homed.values())
     pose = d.client.call("POST", "/v1/move", {"pan_deg": -5})["pose"]
     assert pose["pan_deg"] == pytest.approx(-5.0, abs=0.1)
+
+
+def test_a_modbus_link_that_fails_under_the_re_homing_is_reconnected_and_homed(tmp_path):
+    """The adapter drops out during the re-homing after a drive reset and is back at once: the daemon
+    must not stay 'ready' with unhomed drives (the cycle failed), but reconnect and home again."""
+    from firmware_bridge import open_mount
+    from firmware_bridge.mock.modbus_server import DriveSimulator
+
+    sim = DriveSimulator(link=tmp_path / "usb-drives-if00")  # the profile's own rates: a cycle of seconds
+    url = sim.start("rtu")
+    d = Daemon(url, lambda: open_mount(url, bridge="modbus", timeout_s=1.0, retries=1), bridge="modbus")
+    try:
+        sim.power_cycle()  # a reset with the link up: the daemon re-homes
+        end = time.monotonic() + 20
+        while d.svc.stage != "rehoming" and time.monotonic() < end:
+            time.sleep(0.01)
+        assert d.svc.stage == "rehoming"
+        # Only the cycle may see the failure, as in the soak where the link was back before the next
+        # probe (pymodbus reopens a port for the next request): the watchdog stops watching.
+        d.svc.watchdog.close()
+        time.sleep(0.5)  # into the cycle
+        sim.stop()  # out and straight back in, under the cycle
+        sim.start("rtu")
+        end = time.monotonic() + 60
+        while not (d.health()[0] == 200 and all(d.svc.mount.homed.values())) and time.monotonic() < end:
+            time.sleep(0.1)
+        assert d.health()[0] == 200 and all(d.svc.mount.homed.values()), d.events()
+        pose = d.client.call("POST", "/v1/move", {"pan_deg": 3})["pose"]
+        assert pose["pan_deg"] == pytest.approx(3.0, abs=0.1)
+    finally:
+        d.stop()
+        sim.stop()
