@@ -14,17 +14,18 @@ the reference bundle and a virtual camera. Looks and moves run between faults dr
   link probe's timeouts) or at once (a blip: only the HOMING_DONE bits tell); the daemon must home again;
 - sigkill / sigterm: the daemon killed in the middle of a move, then started again.
 
-After each: /healthz 503 within 2 s (cable, reset), healthy again within a bound (cable 10 s; reset this
-re-homing's time + 10 s; sigkill/sigterm the first start-up's time + 10 s). The drives themselves are the
-judge: every PR0 move a drive received is logged with whether it was homed (0 moves while unhomed, 0
-targets outside the soft limits), and a 20 Hz sampler checks the physical pose of homed drives once they
-are back inside from the switch (0 outside the soft limits). Prints one line of counts. Figures are for
-the machine it runs on: name its CPU with them.
+After each: /healthz 503 within 2 s (cable, reset), healthy and homed again within a bound (cable 10 s;
+reset this re-homing's time + 10 s; sigkill/sigterm the first start-up's time + 10 s). The drives
+themselves are the judge: every PR0 move a drive received is logged with whether it was homed (0 moves
+while unhomed, 0 targets outside the soft limits), and a 20 Hz sampler checks the physical pose of homed
+drives once they are back inside from the switch (0 outside the soft limits). Prints one line of
+counts. Figures are for the machine it runs on: name its CPU with them.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import random
 import re
 import signal
@@ -37,7 +38,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from grbl_peer_link import LIMITS, Daemon  # the same daemon driver and limits
+from grbl_peer_link import LIMITS, Daemon, wait_for  # the same daemon driver and limits
 
 from firmware_bridge.mock.modbus_server import DriveSimulator
 from firmware_bridge.mount import AXES
@@ -120,6 +121,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def homed(d: Daemon) -> bool:
+    mount = d.get("/v1/status", 2.0)[1].get("mount") or {}
+    return bool(mount.get("homed")) and all(mount["homed"].values())
+
+
 def homing_seconds(d: Daemon) -> list[float]:
     return [float(ms) / 1000 for ms in re.findall(r"event=homed ms=([\d.]+)", d.log_text())]
 
@@ -174,8 +180,8 @@ def soak(drives: Drives, d: Daemon, n: int, rng: random.Random, ready_s: float) 
                 d.signal(signal.SIGKILL if fault == "sigkill" else signal.SIGTERM)
                 mover.join()
                 d.start()
-            try:
-                took = d.wait_health(200, ready_s + 120)
+            try:  # healthy and homed: a daemon 'ready' with unhomed drives has not recovered
+                took = wait_for(lambda: d.health() == 200 and homed(d), ready_s + 120, "healthy and homed")
             except TimeoutError:
                 counts["failed_recoveries"] += 1
                 continue
@@ -205,6 +211,9 @@ def main() -> int:
     ap.add_argument("--transport", choices=("rtu", "tcp"), default="rtu")
     args = ap.parse_args()
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # clean up the daemon and the server
+    # the server's own complaints (a request cut by a pulled cable) would reach stderr by logging's
+    # last resort, with pymodbus' frame dump: the soak's line says what counts
+    logging.getLogger("pymodbus").addHandler(logging.NullHandler())
     work = Path(tempfile.mkdtemp(prefix="modbus-link-soak-"))
     (work / "state").mkdir()
     drives = Drives(work, args.transport)
