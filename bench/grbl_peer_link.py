@@ -243,6 +243,12 @@ class Monitor(threading.Thread):
             time.sleep(0.1)
 
 
+def homed(d: Daemon) -> bool:
+    """/v1/status says every axis is homed."""
+    mount = d.get("/v1/status", 2.0)[1].get("mount") or {}
+    return bool(mount.get("homed")) and all(mount["homed"].values())
+
+
 def events(d: Daemon) -> list[str]:
     return [e["event"] for e in d.get("/v1/status")[1].get("link", {}).get("events", [])]
 
@@ -389,32 +395,37 @@ def trip_switch(peer: Peer, d: Daemon, mon: Monitor) -> dict:
     """A move beyond the far pan switch (`--switch-faults` puts it at -165, inside the soft limits, with
     hard limits on): the daemon must report the ALARM, refuse the next move with a fix, and recover by
     the homing its fix names (POST /v1/home: a back-off from the switch, then the cycle)."""
-    t0 = time.monotonic()
     code, body = d.post("/v1/move", {"pan_deg": SWITCH_TRIP_PAN})
+    t0 = time.monotonic()  # recovery counts from the alarm's answer
     mount = d.get("/v1/status")[1].get("mount") or {}
     x, pins = peer.mechanics()
     refused, why = d.post("/v1/move", {"pan_deg": 0.0})
     mon.homing_requested = True
+    t_home = time.monotonic()
     try:
         homed, _ = d.post("/v1/home", {}, timeout=300)
     finally:
         mon.homing_requested = False
+    home_s = time.monotonic() - t_home
     x_after, _ = peer.mechanics()
     alarm = code == 502 and body.get("error") == "alarm" and "ALARM:1" in body.get("message", "")
     return {"alarm_502": alarm,
             "status_alarm": mount.get("state") == "Alarm" or "ALARM" in str(mount.get("alarm")),
             "stopped_at_x": x, "pins": pins,
             "next_move_refused_with_fix": refused == 409 and "/v1/home" in why.get("fix", ""),
-            "home_200": homed == 200, "x_after_home": x_after, "took_s": time.monotonic() - t0}
+            "home_200": homed == 200, "x_after_home": x_after, "home_s": home_s,
+            "after_alarm_s": time.monotonic() - t0}
 
 
-def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float, switch: bool = False) -> dict:
+def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float, switch: bool = False,
+         only: list[str] | None = None) -> dict:
     """`n` random faults between looks and moves; after each, the daemon must notice (cable, reset:
     /healthz 503 within 2 s) and be healthy again within its bound: cable 10 s; reset this re-homing's
     own time + 10 s; SIGKILL/SIGTERM the first start-up's time + 10 s (a new process, no homing when the
     proof holds); `switch` (with --switch-faults): a tripped far switch, reported as an ALARM and
-    recovered by POST /v1/home within the start-up's time + 10 s."""
+    recovered by POST /v1/home (from the alarm's answer: healthy within that request's time + 10 s)."""
     kinds = ["cable", "reset", "sigkill", "sigterm"] + (["switch"] if switch else [])
+    kinds = [k for k in kinds if k in only] if only else kinds
     counts = {k: 0 for k in ("looks", "looks_ok", "moves", "moves_ok", *kinds,
                              "noticed_within_2_s", "recoveries", "late_recoveries", "failed_recoveries")}
     counts.update({k: 0 for k in ("switch_alarm_reported", "switch_move_refused_with_fix",
@@ -464,16 +475,16 @@ def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float, swit
                 d.signal(signal.SIGKILL if fault == "sigkill" else signal.SIGTERM)
                 mover.join()
                 d.start()
-            try:
-                took = d.wait_health(200, ready_s + 180)
+            try:  # healthy and homed: a 'ready' daemon with unhomed axes has not recovered
+                took = wait_for(lambda: d.health() == 200 and homed(d), ready_s + 180, "healthy and homed")
             except TimeoutError:
                 counts["failed_recoveries"] += 1
                 continue
             if fault == "reset":
                 cycles = re.findall(r"event=homed ms=([\d.]+)", d.log_text())
                 bound = (float(cycles[-1]) / 1000 if cycles else ready_s) + 10
-            elif fault == "switch":
-                took, bound = trip["took_s"] + took, ready_s + 10
+            elif fault == "switch":  # a full cycle from the far side: bound by that cycle, as a reset
+                took, bound = trip["after_alarm_s"] + took, trip["home_s"] + 10
             else:
                 bound = 10.0 if fault == "cable" else ready_s + 10
             counts["recoveries"] += 1
@@ -497,6 +508,8 @@ def main() -> int:
     ap.add_argument("--skip-scenarios", action="store_true")
     ap.add_argument("--only", nargs="+", choices=["pull", "hang", "power", "moving", "jog", "switchloop"],
                     help="run these scenarios only")
+    ap.add_argument("--soak-kinds", nargs="+", choices=["cable", "reset", "sigkill", "sigterm", "switch"],
+                    help="draw the soak's faults from these kinds only")
     ap.add_argument("--switch-faults", action="store_true",
                     help=f"the far pan switch at {SWITCH_LAYOUT.split(',')[0]} (inside the soft limits) and "
                          "$21=1: the soak trips it, and the switchloop scenario runs")
@@ -542,7 +555,8 @@ def main() -> int:
             title, run = scenarios[name]
             print(f"{title}: {run()}", flush=True)
         if args.soak:
-            result = soak(peer, d, args.soak, random.Random(args.seed), start["ready_s"], args.switch_faults)
+            result = soak(peer, d, args.soak, random.Random(args.seed), start["ready_s"], args.switch_faults,
+                          args.soak_kinds)
             print(f"soak ({args.soak} faults, seed {args.seed}): {result}")
     finally:
         d.signal(signal.SIGTERM)

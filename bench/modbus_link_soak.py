@@ -38,7 +38,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from grbl_peer_link import LIMITS, Daemon, wait_for  # the same daemon driver and limits
+from grbl_peer_link import LIMITS, Daemon, homed, wait_for  # the same daemon driver and limits
 
 from firmware_bridge.mock.modbus_server import DriveSimulator
 from firmware_bridge.mount import AXES
@@ -108,10 +108,10 @@ class Judge(threading.Thread):
         total = unhomed = outside = 0
         for axis in AXES:
             lo, hi = LIMITS[LIMIT_KEYS[axis]]
-            for target, homed in self.sim.axis(axis).move_log:
+            for target, was_homed in self.sim.axis(axis).move_log:
                 total += 1
-                unhomed += not homed
-                outside += homed and not lo - 1e-3 <= target <= hi + 1e-3
+                unhomed += not was_homed
+                outside += was_homed and not lo - 1e-3 <= target <= hi + 1e-3
         return {"drive_moves": total, "drive_moves_unhomed": unhomed, "drive_targets_outside": outside}
 
 
@@ -119,11 +119,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def homed(d: Daemon) -> bool:
-    mount = d.get("/v1/status", 2.0)[1].get("mount") or {}
-    return bool(mount.get("homed")) and all(mount["homed"].values())
 
 
 def homing_seconds(d: Daemon) -> list[float]:
