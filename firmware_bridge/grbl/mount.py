@@ -188,11 +188,15 @@ class GrblMount(GrblLinkCheck, BusyWait, SwitchProbe, SwitchRelease, HomingProof
         # A board that resets on open prints its banner; one already running answers `?`.
         deadline = time.monotonic() + timeout_s
         next_probe = 0.0
-        reset_sent = False
+        reset_sent, reset_at = False, 0.0
         self._expect_reset = True  # a banner now is the board booting, not a surprise
         with self._io:
             while not (self._banner_seen or self._status is not None):
                 now = time.monotonic()
+                if reset_sent and self._link.last_rx > reset_at:
+                    # it answered our reset (a reset inside another process's `$H`: ALARM:6, then
+                    # the banner seconds later): wait while it talks, up to 4 timeouts after the reset
+                    deadline = min(max(deadline, self._link.last_rx + timeout_s), reset_at + 4 * timeout_s)
                 if now >= deadline:
                     if reset_sent:
                         raise NoResponse(
@@ -200,8 +204,10 @@ class GrblMount(GrblLinkCheck, BusyWait, SwitchProbe, SwitchRelease, HomingProof
                             f"check the baud rate, or try --bridge modbus",
                             port=self.port,
                         )
-                    # maybe an alarm lock that answers nothing: one soft reset, then a last wait
+                    # maybe an alarm lock that answers nothing, or a homing cycle (Grbl answers no `?`
+                    # inside `$H`): one soft reset, then a last wait
                     self._expect_reset = reset_sent = True
+                    reset_at = time.monotonic()
                     self._write(RT_RESET)
                     deadline = now + max(0.5, timeout_s / 2)
                 if now >= next_probe:

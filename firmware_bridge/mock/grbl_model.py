@@ -24,7 +24,9 @@ SUSPENDED_STATES = frozenset({"Hold", "Door", "Sleep"})
 # `event_scale`: 1 by default, FAST_EVENT_SCALE with fast=True, so CI keeps the order, not the wait)
 RESET_TO_CONTINUE_DELAY_S = {1: 0.5, 2: 0.5}  # ALARM:N, then "[MSG:Reset to continue]"; a reset
 # sent in between is ignored
-BANNER_DELAY_S = {3: 0.5}  # a reset that raised ALARM:N, then the banner; bytes in between are lost
+# a reset that raised ALARM:N, then the banner; bytes in between are lost. 6 (a reset inside `$H`):
+# Grbl 1.1h on the peer printed its banner 2.4 s after the alarm line (4.6 s after the reset)
+BANNER_DELAY_S = {3: 0.5, 6: 2.4}
 FAST_EVENT_SCALE = 0.1
 FAST_SETTINGS: dict[int, float] = {  # sim://?fast=1 : moves and homing in milliseconds (tests)
     110: 120000.0, 111: 120000.0, 112: 240000.0,

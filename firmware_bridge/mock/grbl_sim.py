@@ -491,6 +491,8 @@ class GrblSimulator(GcodeMixin, MotionMixin):
             aborted = 3
         if aborted is not None:
             self._emit_alarm(aborted)
+        if aborted == 6:
+            self._emit("ok")  # the aborted `$H` line still gets its `ok` (seen on Grbl 1.1h, the peer)
         self._critical, self._critical_msg_at = False, None
         self._block, self._speed, self._hold, self._cancel = None, 0.0, False, False
         self._planner.clear()

@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 
 import pytest
+import serial
 
 from firmware_bridge.grbl.motion_journal import MotionJournal
 from firmware_bridge.grbl.mount import GrblMount
@@ -90,6 +91,21 @@ def test_open_waits_for_a_move_another_program_left_running(tmp_path):
             assert sim.state == "Idle" and sim.machine_position()[0] == pytest.approx(-20.0)
             assert len(mount.busy_waits) == 1 and "on connect" in mount.busy_waits[0][0]
             assert mount.settings[110] == 600.0  # `$$` was read after the wait
+
+
+def test_open_during_another_processs_homing_cycle_waits_for_the_banner_after_its_reset(tmp_path):
+    # a killed `home` left its `$H` running: Grbl answers no `?` inside the cycle, so the new process
+    # resets it after its connect timeout; the banner then comes seconds after the ALARM:6 (2.4 s on the
+    # peer), longer than the short wait meant for a board that answered nothing at all
+    with GrblSimulator(fast=True, event_scale=1.0, seek_mm_min=1500.0, feed_mm_min=1000.0,
+                       homing_init_lock=False) as sim:
+        with serial.Serial(sim.path, 115200, timeout=0.3) as other:  # its start-up banner: read
+            other.read(4096)
+        sim.run_line("$H")
+        assert sim.wait_until(lambda s: s.state == "Home")
+        with GrblMount.open(sim.path, state_dir=tmp_path, **FAST) as mount:
+            assert sim.state == "Alarm"  # the reset ended the other cycle: this one must home again
+            assert mount.status().state.value == "Alarm" and not any(mount.homed.values())
 
 
 def test_home_waits_for_a_backoff_jog_then_restores_the_limits_and_homes(tmp_path):
