@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 
 import pytest
+import serial
 
 from firmware_bridge.grbl.motion_journal import MotionJournal
 from firmware_bridge.grbl.mount import GrblMount
@@ -92,6 +93,21 @@ def test_open_waits_for_a_move_another_program_left_running(tmp_path):
             assert mount.settings[110] == 600.0  # `$$` was read after the wait
 
 
+def test_open_during_another_processs_homing_cycle_waits_for_the_banner_after_its_reset(tmp_path):
+    # a killed `home` left its `$H` running: Grbl answers no `?` inside the cycle, so the new process
+    # resets it after its connect timeout; the banner then comes seconds after the ALARM:6 (2.4 s on the
+    # peer), longer than the short wait meant for a board that answered nothing at all
+    with GrblSimulator(fast=True, event_scale=1.0, seek_mm_min=1500.0, feed_mm_min=1000.0,
+                       homing_init_lock=False) as sim:
+        with serial.Serial(sim.path, 115200, timeout=0.3) as other:  # its start-up banner: read
+            other.read(4096)
+        sim.run_line("$H")
+        assert sim.wait_until(lambda s: s.state == "Home")
+        with GrblMount.open(sim.path, state_dir=tmp_path, **FAST) as mount:
+            assert sim.state == "Alarm"  # the reset ended the other cycle: this one must home again
+            assert mount.status().state.value == "Alarm" and not any(mount.homed.values())
+
+
 def test_home_waits_for_a_backoff_jog_then_restores_the_limits_and_homes(tmp_path):
     # a process died while jogging an axis off its switch with $20/$21 off: its journal says to restore them
     settings = {**SLOW, 20: 0.0, 21: 0.0, 22: 1.0}
@@ -119,3 +135,32 @@ def test_a_modbus_link_that_goes_away_is_seen_without_a_request(transport):
             time.sleep(0.05)
         assert reason is not None and "lost the link" in reason
         assert not any(m.homed.values())
+
+
+def test_a_modbus_drive_reset_while_the_link_stays_up_is_reported():
+    from firmware_bridge import open_mount
+
+    with open_mount("sim://?fast=1", bridge="modbus", timeout_s=0.3, retries=0) as m:
+        m.home(timeout=20)
+        assert m.check_link() is None  # homed, answering: alive
+        m.simulator.power_cycle("tilt")
+        reason = m.check_link()
+        assert reason is not None and "tilt (slave 2)" in reason and "was reset" in reason
+        assert not any(m.homed.values())
+
+
+def test_a_closed_modbus_rtu_mount_never_reopens_its_port():
+    """A request racing the close (a /v1/status read while the watchdog closes a dead mount) must not
+    reopen the port: pymodbus would, and its exclusive lock would refuse the mount that replaces it."""
+    from firmware_bridge import ConnectionLost, open_mount
+    from firmware_bridge.mock.modbus_server import DriveSimulator
+    from firmware_bridge.modbus.profile import Reg
+
+    with DriveSimulator() as sim:
+        url = sim.start("rtu")
+        old = open_mount(url, bridge="modbus", timeout_s=1.0)
+        old.close()
+        with pytest.raises(ConnectionLost, match="closed"):
+            old.bus.read(1, Reg.MOTION_STATUS)
+        with open_mount(url, bridge="modbus", timeout_s=1.0) as new:
+            assert new.check_link() is None
