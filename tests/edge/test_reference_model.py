@@ -21,18 +21,18 @@ from edge.inference.runtime import Runtime
 ROOT = Path(__file__).resolve().parents[2]
 CHECKPOINT = ROOT / "export" / "reference_checkpoint"
 # On these 20 episodes (deterministic for a given bundle; looks start wide, zoom 0) the shipped bundle
-# (run Q's last step, fp32, on an AMD EPYC with AVX-512 VNNI) measured IoU > 0.5 on 65%, mean IoU
-# 0.521, tilt MAE 0.58° and CR@1 60%; with up to 3 looks CR@3 90% (2.3 looks); docs/reference-model.md
-# has the 200-episode table (69.0%, 1.79°, CR@1 66.5%, CR@3 87.5%). The bundle before (N, nbits8)
-# measured 60% / 0.484 / 2.10° / 60% / 70% here, and an early checkpoint that did not ground yet
-# (run D, step ~900) 0% IoU > 0.5 with mean IoU 0.015 on the first 10. The bounds sit two episodes
-# under today's (another CPU's fp32 kernels may sum in another order and move a near-tie), mean IoU
-# 0.47 (10% under), tilt 1.6° (one far miss moves it by ~1°).
-FLOOR_IOU_HIT = 0.55
-FLOOR_IOU_MEAN = 0.47
-FLOOR_CR_FIRST = 0.50
-FLOOR_CR_RELOOK = 0.80
-CEILING_TILT_MAE = 1.6
+# (run R's last step, int8 with 7-bit weights, on an AMD EPYC with AVX-512 VNNI) measured IoU > 0.5 on
+# 75%, mean IoU 0.650, tilt MAE 0.32° and CR@1 85%; with up to 3 looks CR@3 100% (2.15 looks);
+# docs/reference-model.md has the 200-episode table (75.0%, 1.60°, CR@1 69.5%, CR@3 88.0%). The bundle
+# before (Q, fp32) measured 65% / 0.521 / 0.58° / 60% / 90% here, and an early checkpoint that did not
+# ground yet (run D, step ~900) 0% IoU > 0.5 with mean IoU 0.015 on the first 10. The bounds sit two
+# episodes under today's (another CPU's kernels may sum in another order and move a near-tie), mean IoU
+# 0.58 (10% under), tilt 1.3° (one far miss moves it by ~1°).
+FLOOR_IOU_HIT = 0.65
+FLOOR_IOU_MEAN = 0.58
+FLOOR_CR_FIRST = 0.75
+FLOOR_CR_RELOOK = 0.90
+CEILING_TILT_MAE = 1.3
 
 
 def test_reference_resolves_to_the_packaged_bundle_and_its_hashes_check():
