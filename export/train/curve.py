@@ -36,7 +36,8 @@ def _samples_at(entry: dict[str, Any], train: list[dict[str, Any]]) -> float | N
 
 def series(log: dict[str, Any]) -> list[dict[str, Any]]:
     """[{name, samples, iou50, cr1 (None where not measured)}] for each run in `log`, oldest first."""
-    runs = [*log.get("history", []), {"name": log.get("config", {}).get("out", "this run"),
+    out_dir = log.get("config", {}).get("out")  # the run's directory: its name, not where it lay
+    runs = [*log.get("history", []), {"name": Path(out_dir).name if out_dir else "this run",
                                       "train": log.get("train", []), "eval": log.get("eval", [])}]
     out = []
     for run in runs:
