@@ -55,8 +55,9 @@ def make_daemon():
     config = load_config(None, {
         "port": "sim://?fast=1", "camera": "sim:generate?seed=1", "bundle": "reference",
         "listen": "127.0.0.1:0",
-        "start_pose": "home", "settle_ms": 0.0, "threads": 1, "live": f"127.0.0.1:{free_port()}",
-        "live_frame_hz": 5.0}, default_path=Path("/nonexistent/edge.toml"))
+        "start_pose": "home", "settle_ms": 0.0, "threads": 1, "max_looks": 1,  # one look per request
+        "live": f"127.0.0.1:{free_port()}", "live_frame_hz": 5.0},
+        default_path=Path("/nonexistent/edge.toml"))
     return assemble(config)
 
 
