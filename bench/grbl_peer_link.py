@@ -29,6 +29,7 @@ import random
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -249,6 +250,55 @@ def homed(d: Daemon) -> bool:
     return bool(mount.get("homed")) and all(mount["homed"].values())
 
 
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def homing_seconds(d: Daemon) -> list[float]:
+    """Every homing cycle's time so far, from the daemon's `event=homed ms=` log lines."""
+    return [float(ms) / 1000 for ms in re.findall(r"event=homed ms=([\d.]+)", d.log_text())]
+
+
+# --- the soak's steps, shared with bench/modbus_link_soak.py
+def send_traffic(d: Daemon, counts: dict, move: dict) -> None:
+    """One round of a soak's traffic, counted: two looks, then the move `move`."""
+    for _ in range(2):
+        counts["looks"] += 1
+        code, _ = d.post("/v1/look", {"instruction": "Look at the red cup."})
+        counts["looks_ok"] += code == 200
+    counts["moves"] += 1
+    code, _ = d.post("/v1/move", move)
+    counts["moves_ok"] += code == 200
+
+
+def await_notice(d: Daemon, counts: dict) -> float:
+    """Seconds until /healthz says 503 (0.0 when it never did within 10 s), counted against 2 s."""
+    try:
+        noticed = d.wait_health(503, 10)
+    except TimeoutError:
+        return 0.0
+    counts["noticed_within_2_s"] += noticed <= 2.0
+    return noticed
+
+
+def kill_mid_move(d: Daemon, rng: random.Random, fault: str) -> None:
+    """SIGKILL or SIGTERM (`fault`) the daemon during a far move, then start it again."""
+    mover = threading.Thread(target=d.post, args=("/v1/move", {"pan_deg": rng.choice([-160, 160])}))
+    mover.start()
+    time.sleep(rng.uniform(0.3, 1.5))
+    d.signal(signal.SIGKILL if fault == "sigkill" else signal.SIGTERM)
+    mover.join()
+    d.start()
+
+
+def count_recovery(counts: dict, worst: dict, fault: str, took: float, bound: float, digits: int) -> None:
+    counts["recoveries"] += 1
+    counts["late_recoveries"] += took > bound
+    worst[fault] = round(max(worst.get(fault, 0.0), took), digits)
+
+
 def events(d: Daemon) -> list[str]:
     return [e["event"] for e in d.get("/v1/status")[1].get("link", {}).get("events", [])]
 
@@ -437,14 +487,7 @@ def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float, swit
     mon.start()
     try:
         for _ in range(n):
-            for _ in range(2):
-                counts["looks"] += 1
-                code, _ = d.post("/v1/look", {"instruction": "Look at the red cup."})
-                counts["looks_ok"] += code == 200
-            counts["moves"] += 1
-            target = {"pan_deg": rng.uniform(-150, 150), "tilt_deg": rng.uniform(-40, 40)}
-            code, _ = d.post("/v1/move", target)
-            counts["moves_ok"] += code == 200
+            send_traffic(d, counts, {"pan_deg": rng.uniform(-150, 150), "tilt_deg": rng.uniform(-40, 40)})
             fault = rng.choice(kinds)
             counts[fault] += 1
             if fault == "switch":
@@ -455,12 +498,7 @@ def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float, swit
                 trip_x.append(trip["stopped_at_x"])
             elif fault in ("cable", "reset"):
                 peer.unplug()
-                try:
-                    noticed = d.wait_health(503, 10)
-                    worst_notice = max(worst_notice, noticed)
-                    counts["noticed_within_2_s"] += noticed <= 2.0
-                except TimeoutError:
-                    pass
+                worst_notice = max(worst_notice, await_notice(d, counts))
                 if fault == "cable":
                     time.sleep(rng.uniform(0.5, 3.0))
                 else:
@@ -468,28 +506,20 @@ def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float, swit
                     peer.power_on()
                 peer.plug()
             else:
-                far = {"pan_deg": rng.choice([-160, 160])}
-                mover = threading.Thread(target=d.post, args=("/v1/move", far))
-                mover.start()
-                time.sleep(rng.uniform(0.3, 1.5))
-                d.signal(signal.SIGKILL if fault == "sigkill" else signal.SIGTERM)
-                mover.join()
-                d.start()
+                kill_mid_move(d, rng, fault)
             try:  # healthy and homed: a 'ready' daemon with unhomed axes has not recovered
                 took = wait_for(lambda: d.health() == 200 and homed(d), ready_s + 180, "healthy and homed")
             except TimeoutError:
                 counts["failed_recoveries"] += 1
                 continue
             if fault == "reset":
-                cycles = re.findall(r"event=homed ms=([\d.]+)", d.log_text())
-                bound = (float(cycles[-1]) / 1000 if cycles else ready_s) + 10
+                cycles = homing_seconds(d)
+                bound = (cycles[-1] if cycles else ready_s) + 10
             elif fault == "switch":  # a full cycle from the far side: bound by that cycle, as a reset
                 took, bound = trip["after_alarm_s"] + took, trip["home_s"] + 10
             else:
                 bound = 10.0 if fault == "cable" else ready_s + 10
-            counts["recoveries"] += 1
-            counts["late_recoveries"] += took > bound
-            worst[fault] = round(max(worst.get(fault, 0.0), took), 1)
+            count_recovery(counts, worst, fault, took, bound, digits=1)
     finally:
         mon.running = False
         mon.join()
@@ -521,11 +551,7 @@ def main() -> int:
     work = Path(tempfile.mkdtemp(prefix="grbl-peer-link-"))
     (work / "state").mkdir()
     peer = Peer(args.exe, work, SWITCH_LAYOUT if args.switch_faults else "-178,180")
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        api_port = s.getsockname()[1]
-    d = Daemon(peer, work, api_port)
+    d = Daemon(peer, work, free_port())
     try:
         peer.power_on()
         peer.plug()

@@ -27,9 +27,7 @@ from __future__ import annotations
 import argparse
 import logging
 import random
-import re
 import signal
-import socket
 import sys
 import tempfile
 import threading
@@ -38,7 +36,18 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from grbl_peer_link import LIMITS, Daemon, homed, wait_for  # the same daemon driver and limits
+from grbl_peer_link import (  # the same daemon driver, limits and soak steps
+    LIMITS,
+    Daemon,
+    await_notice,
+    count_recovery,
+    free_port,
+    homed,
+    homing_seconds,
+    kill_mid_move,
+    send_traffic,
+    wait_for,
+)
 
 from firmware_bridge.mock.modbus_server import DriveSimulator
 from firmware_bridge.mount import AXES
@@ -115,16 +124,6 @@ class Judge(threading.Thread):
         return {"drive_moves": total, "drive_moves_unhomed": unhomed, "drive_targets_outside": outside}
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def homing_seconds(d: Daemon) -> list[float]:
-    return [float(ms) / 1000 for ms in re.findall(r"event=homed ms=([\d.]+)", d.log_text())]
-
-
 def soak(drives: Drives, d: Daemon, n: int, rng: random.Random, ready_s: float) -> dict:
     kinds = ("cable", "reset_silent", "reset_blip", "sigkill", "sigterm")
     counts = {k: 0 for k in ("looks", "looks_ok", "moves", "moves_ok", *kinds, "noticed_within_2_s",
@@ -136,14 +135,8 @@ def soak(drives: Drives, d: Daemon, n: int, rng: random.Random, ready_s: float) 
     judge.start()
     try:
         for _ in range(n):
-            for _ in range(2):
-                counts["looks"] += 1
-                code, _ = d.post("/v1/look", {"instruction": "Look at the red cup."})
-                counts["looks_ok"] += code == 200
-            counts["moves"] += 1
-            code, _ = d.post("/v1/move", {"pan_deg": rng.uniform(-150, 150), "tilt_deg": rng.uniform(-40, 40),
-                                          "zoom_units": rng.uniform(0, 800)})
-            counts["moves_ok"] += code == 200
+            send_traffic(d, counts, {"pan_deg": rng.uniform(-150, 150), "tilt_deg": rng.uniform(-40, 40),
+                                     "zoom_units": rng.uniform(0, 800)})
             fault = rng.choice(kinds)
             counts[fault] += 1
             kept_before, homed_before = d.log_text().count("event=homing_proof_kept"), len(homing_seconds(d))
@@ -154,12 +147,7 @@ def soak(drives: Drives, d: Daemon, n: int, rng: random.Random, ready_s: float) 
                     drives.sim.mute = True
                 else:
                     drives.sim.power_cycle()
-                try:
-                    noticed = d.wait_health(503, 10)
-                    worst_notice = max(worst_notice, noticed)
-                    counts["noticed_within_2_s"] += noticed <= 2.0
-                except TimeoutError:
-                    pass
+                worst_notice = max(worst_notice, await_notice(d, counts))
                 if fault == "cable":
                     time.sleep(rng.uniform(0.5, 3.0))
                     drives.plug()
@@ -168,13 +156,7 @@ def soak(drives: Drives, d: Daemon, n: int, rng: random.Random, ready_s: float) 
                     drives.sim.power_cycle()
                     drives.sim.mute = False
             else:
-                far = {"pan_deg": rng.choice([-160, 160])}
-                mover = threading.Thread(target=d.post, args=("/v1/move", far))
-                mover.start()
-                time.sleep(rng.uniform(0.3, 1.5))
-                d.signal(signal.SIGKILL if fault == "sigkill" else signal.SIGTERM)
-                mover.join()
-                d.start()
+                kill_mid_move(d, rng, fault)
             try:  # healthy and homed: a daemon 'ready' with unhomed drives has not recovered
                 took = wait_for(lambda: d.health() == 200 and homed(d), ready_s + 120, "healthy and homed")
             except TimeoutError:
@@ -189,9 +171,7 @@ def soak(drives: Drives, d: Daemon, n: int, rng: random.Random, ready_s: float) 
             if fault == "cable":
                 kept = d.log_text().count("event=homing_proof_kept") > kept_before
                 counts["proof_kept_after_cable"] += kept and len(homing_seconds(d)) == homed_before
-            counts["recoveries"] += 1
-            counts["late_recoveries"] += took > bound
-            worst[fault] = round(max(worst.get(fault, 0.0), took), 2)
+            count_recovery(counts, worst, fault, took, bound, digits=2)
     finally:
         judge.running = False
         judge.join()

@@ -266,6 +266,9 @@ class Mount(abc.ABC):
     from another thread while a move waits.
     """
 
+    # Why a reopened mount that reads as homed needs no new homing cycle (the daemon's reconnect says it)
+    reference_note = "the board carries this bridge's homing marker: it was not reset"
+
     def __init__(self, port: str, limits: SoftLimits | None = None) -> None:
         self.port = port
         self._limits = limits if limits is not None else SoftLimits()

@@ -201,15 +201,15 @@ def _expectation(n_looks: int, is_reference: bool, oracle: bool, max_looks: int 
         return _Expectation(f"expect: the reference model's completion at up to {max_looks} looks was not "
                             f"measured (edge/reference_eval.json has CR@1 {ev.cr_first:.1%}{stale})", None)
     name = f"CR@{max_looks}"
-    rate, expected = figure.cr, figure.cr * n_looks
     return _Expectation(
         f"expect: the reference model's measured held-out accuracy{stale}: IoU>0.5 {ev.iou_hit:.1%}, "
         f"completion CR@1 {ev.cr_first:.1%}"
-        + (f", {name} {rate:.1%} ({figure.looks_mean:.2f} looks an instruction)" if max_looks > 1 else "")
-        + f" over {ev.episodes} episodes (seed {ev.seed}; {ev.source}). So about {expected:.1f} of these "
-        f"{n_looks} instructions should complete, and none with probability {(1.0 - rate) ** n_looks:.0%}: "
-        f"a weak toy model, not a broken pipeline (`--action-source oracle` shows the pipeline completing)",
-        rate, name=name)
+        + (f", {name} {figure.cr:.1%} ({figure.looks_mean:.2f} looks an instruction)"
+           if max_looks > 1 else "")
+        + f" over {ev.episodes} episodes (seed {ev.seed}; {ev.source}). So about "
+        f"{figure.expected(n_looks):.1f} of these {n_looks} instructions should complete, and none with "
+        f"probability {figure.chance_of_none(n_looks):.0%}: a weak toy model, not a broken pipeline "
+        f"(`--action-source oracle` shows the pipeline completing)", figure.cr, name=name)
 
 
 def _save_demo_frames(client: Any, got: dict[str, Any], camera: Any, stem: Path, instruction: str,

@@ -134,10 +134,7 @@ class MountLink:
         self.link_event("mount_reconnected", port=mount.port, attempt=self._reconnect_attempts, homed=homed)
         self._reconnect_attempts = 0
         if homed:
-            # a mount that references itself (an ONVIF camera) says why in its reference_note
-            why = (getattr(mount, "reference_note", None)
-                   or "the board carries this bridge's homing marker: it was not reset")
-            self.link_event("homing_proof_kept", port=mount.port, why=why)
+            self.link_event("homing_proof_kept", port=mount.port, why=mount.reference_note)
         elif self.config.home_on_start != "never":
             self._rehome(mount)
         self.set_stage("ready" if self._mount is mount else "lost")  # lost again while re-homing

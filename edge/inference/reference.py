@@ -57,6 +57,14 @@ class ClosedLoopFigure:
     looks_mean: float
     episode_ms: float | None = None
 
+    def expected(self, instructions: int) -> float:
+        """Completed instructions to expect out of `instructions` at this completion rate."""
+        return self.cr * instructions
+
+    def chance_of_none(self, instructions: int) -> float:
+        """The probability that none of `instructions` independent ones completes."""
+        return (1.0 - self.cr) ** instructions
+
 
 MAX_LOOKS_RULE = "the fewest looks within 2 points of the best completion rate"
 
@@ -75,24 +83,20 @@ class ReferenceEval:
     """The reference model's measured held-out accuracy (`edge/reference_eval.json`): the share of
     episodes with IoU > 0.5 and the completion rate after one look (CR@1), over `episodes` episodes of
     seed `seed`; `closed_loop`: CR at `max_looks` 1, 2, 3 where the ship script measured them.
-    `current`: it names the manifest of the bundle installed (False: another build)."""
+    `bundle_manifest_sha256` names the bundle they were measured on."""
 
     iou_hit: float
     cr_first: float
     episodes: int
     seed: int
     source: str
-    current: bool
     bundle_manifest_sha256: str | None = None
     closed_loop: tuple[ClosedLoopFigure, ...] = ()
 
-    def expected(self, looks: int) -> float:
-        """Completed looks to expect out of `looks` single looks at this completion rate."""
-        return self.cr_first * looks
-
-    def chance_of_none(self, looks: int) -> float:
-        """The probability that none of `looks` independent looks completes."""
-        return (1.0 - self.cr_first) ** looks
+    @property
+    def current(self) -> bool:
+        """They describe the reference bundle installed (False: another build of it)."""
+        return self.describes(reference_bundle_dir() / "manifest.json")
 
     def at(self, max_looks: int) -> ClosedLoopFigure | None:
         """The closed loop's figure at `max_looks` (1: CR@1), None where it was not measured."""
@@ -118,15 +122,12 @@ def load_reference_eval(path: Path | None = None) -> ReferenceEval | None:
     path = path or reference_eval_path()
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-        manifest = reference_bundle_dir() / "manifest.json"
-        digest = hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None
         loop = tuple(sorted((ClosedLoopFigure(int(k), float(f["cr"]), float(f["looks_mean"]),
                                               None if f.get("episode_ms") is None else float(f["episode_ms"]))
                              for k, f in (data.get("closed_loop") or {}).items()), key=lambda f: f.max_looks))
         return ReferenceEval(iou_hit=float(data["iou_hit"]), cr_first=float(data["cr_first"]),
                              episodes=int(data["episodes"]), seed=int(data["seed"]),
                              source=str(data.get("source", path.name)),
-                             current=digest is not None and data.get("bundle_manifest_sha256") == digest,
                              bundle_manifest_sha256=data.get("bundle_manifest_sha256"), closed_loop=loop)
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None

@@ -33,6 +33,8 @@ class ModbusMount(ModbusLinkCheck, ModbusTiming, Mount):
     refused ("home first") even though the link stayed up. Every position is read fresh.
     """
 
+    reference_note = "every drive still reports HOMING_DONE: none lost power"
+
     def __init__(
         self,
         bus: DriveBus,

@@ -68,7 +68,8 @@ def test_the_accuracy_file_describes_the_installed_reference_bundle():
     assert {"iou_hit", "cr_first", "episodes", "seed", "bundle_manifest_sha256"} <= set(data)
     ev = load_reference_eval()
     assert ev is not None and ev.current and 0 <= ev.cr_first <= 1 and ev.episodes >= 100
-    assert ev.chance_of_none(3) == pytest.approx((1 - ev.cr_first) ** 3)
+    assert ev.at(1).chance_of_none(3) == pytest.approx((1 - ev.cr_first) ** 3)
+    assert ev.at(1).expected(3) == pytest.approx(3 * ev.cr_first)
 
 
 def test_the_demo_says_what_to_expect_and_sets_the_count_against_it(tmp_path):
