@@ -154,6 +154,15 @@ def _run(bundle: str, options: Any, threads: int, label: str, providers: Any = N
     return done, time.monotonic() - t0
 
 
+def _input_width(bundle: str) -> int | None:
+    """The model input's width the bundle's vision graph was exported for (preprocess.json), or None."""
+    try:
+        width = json.loads((Path(bundle) / "preprocess.json").read_text(encoding="utf-8")).get("width")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return width if isinstance(width, int) else None
+
+
 def _print(runs: list[tuple[str, tuple[list[Any], float]]], options: Any, as_json: bool,
            report_dir: str | None) -> None:
     from edge.eval.score import agreement, summarise, table
@@ -164,6 +173,9 @@ def _print(runs: list[tuple[str, tuple[list[Any], float]]], options: Any, as_jso
     opts = {"bundle": bundle, "episodes": options.episodes, "seed": options.seed,
             "action_source": options.action_source, "max_looks": options.max_looks,
             "camera": options.camera_spec, "seconds": round(seconds, 1)}
+    width = _input_width(bundle)
+    if width:
+        opts["input_width"] = width
     extra: dict[str, Any] = {}
     if others:
         b2, (results2, _s2) = others[0]

@@ -11,6 +11,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from edge.eval.misses import markdown as misses_markdown
+from edge.eval.misses import where_missed
 from edge.eval.score import AXES, EpisodeResult, table
 
 WORST = 8
@@ -22,10 +24,12 @@ _LEGEND_H = 28  # the legend strip above the rows, pixels
 
 def write_report(out_dir: str | Path, options: dict[str, Any], summary: dict[str, Any],
                  results: Sequence[EpisodeResult], extra: dict[str, Any] | None = None) -> list[Path]:
-    """Write the report files into `out_dir` (created); returns their paths."""
+    """Write the report files into `out_dir` (created); returns their paths. `options["input_width"]`,
+    where given, names the size rows of "where the misses are" in model-input pixels too."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    data = {"options": options, "summary": summary, **(extra or {}),
+    extra = {**(extra or {}), "misses": where_missed(results)}
+    data = {"options": options, "summary": summary, **extra,
             "episodes": [r.to_dict() for r in results]}
     paths = [out / "report.json", out / "report.md"]
     paths[0].write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
@@ -113,18 +117,19 @@ def _write_png(path: Path, img: np.ndarray) -> None:
 
 
 def _markdown(options: dict[str, Any], summary: dict[str, Any], worst: Sequence[EpisodeResult],
-              extra: dict[str, Any] | None) -> str:
+              extra: dict[str, Any]) -> str:
     lines = ["# eyevla-edge eval", "", "```", table([(options["action_source"], summary)],
                                                      options.get("max_looks", 1)), "```", "",
              "Options: " + ", ".join(f"`{k}={v}`" for k, v in options.items()), ""]
-    if extra and "compare" in extra:
+    if "compare" in extra:
         c = extra["compare"]["agreement"]
         lines += [f"Agreement with `{extra['compare']['bundle']}`: same box (within {c['box_px']:g} px) "
                   f"{c['same_box']:.1%}, same action tokens {c['same_tokens']:.1%}, same verdict "
                   f"{c['same_verdict']:.1%}", ""]
     lines += ["| stage | p50 ms | p95 ms |", "|---|---|---|"]
     lines += [f"| {k} | {v['p50']} | {v['p95']} |" for k, v in summary["latency_ms"].items()]
-    lines += ["", "## Worst episodes (worst.png)", "",
+    lines += ["", *misses_markdown(extra["misses"], options.get("input_width"))]
+    lines += ["## Worst episodes (worst.png)", "",
               "| # | instruction | IoU | pan error ° | tilt error ° | met |", "|---|---|---|---|---|---|"]
     lines += [f"| {r.episode.index} | {r.episode.instruction} | {r.iou:.2f} | {r.abs_error['pan_deg']:.2f} | "
               f"{r.abs_error['tilt_deg']:.2f} | {'yes' if r.completed else 'no'} |" for r in worst]

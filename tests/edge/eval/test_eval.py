@@ -160,6 +160,10 @@ def test_eval_cli_prints_json_and_writes_the_report(tiny_bundle_int8, tiny_bundl
     assert set(data["compare"]["agreement"]) >= {"same_box", "same_tokens", "same_verdict"}
     report = json.loads((out / "report.json").read_text())
     assert len(report["episodes"]) == 3 and "CR" in (out / "report.md").read_text()
+    assert sum(report["misses"]["modes"].values()) == 3  # every first look in one failure mode
+    assert sum(row["episodes"] for row in report["misses"]["by_size"]) == 3
+    assert "## Where the misses are" in (out / "report.md").read_text()
+    assert report["options"]["input_width"] == json.loads((tiny_bundle_int8 / "preprocess.json").read_text())["width"]
     for name in ("hist_pan", "hist_tilt", "hist_zoom", "worst"):
         assert cv2.imread(str(out / f"{name}.png")) is not None
 
