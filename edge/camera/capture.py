@@ -3,7 +3,10 @@
 The OpenCV source reads on a background thread that keeps only the latest frame (behind a lock and a
 condition), so a decision never gets a stale buffered frame. After `max_failures` consecutive failed
 reads the source is marked lost: `read_latest` raises `CameraLost` until a reconnect (retried every
-`reconnect_interval_s`) brings frames back.
+`reconnect_interval_s`) brings frames back. A network stream (RTSP, HTTP) is bounded in time as well:
+opening it, and each read, may take `stream_timeout_s`; a read that runs out of it marks the stream
+lost at once (a camera that hangs sends nothing, so counting failures would wait N timeouts). Its
+user and password are kept apart from the URL that is shown (`edge.camera.stream_url`).
 """
 
 from __future__ import annotations
@@ -18,8 +21,10 @@ import cv2
 
 from edge.camera.gstreamer import opencv_has_gstreamer
 from edge.camera.latest import LatestFrame, ReaderThreadSource
+from edge.camera.stream_url import is_network_url, redact, split_credentials, with_credentials
 from edge.frames import DEFAULT_TIMEOUT_S, CameraError, CameraLost, Frame, FrameSource
 
+_OPENCV_LOG_LOCK = threading.Lock()  # OpenCV's log level is one for the process
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
 
 
@@ -57,7 +62,7 @@ def quiet_opencv_log() -> None:
 
 
 def _describe(source: int | str) -> str:
-    return f"camera index {source}" if isinstance(source, int) else f"camera {source!r}"
+    return f"camera index {source}" if isinstance(source, int) else f"camera {redact(source)!r}"
 
 
 def _open_fix(source: int | str) -> str:
@@ -83,20 +88,33 @@ class OpenCVCamera(ReaderThreadSource):
     loop: at its end the reads fail like an unplugged camera's. `max_failures` consecutive failed reads
     mark the source lost; it then reopens every `reconnect_interval_s` until frames come back.
     `backend`: a cv2.CAP_* API preference (default: GStreamer for pipelines, else automatic).
+    A network URL's `user` and `password` (or the ones written in it) are used only to open it; `source`
+    and `name` never hold the password. `stream_timeout_s` bounds opening a network stream and each read.
     """
 
     def __init__(self, source: int | str, *, width: int | None = None, height: int | None = None,
                  fps: float | None = None, fourcc: str | None = None, max_failures: int = 10,
                  reconnect_interval_s: float = 1.0, pace: bool | None = None, backend: int | None = None,
-                 name: str | None = None):
+                 name: str | None = None, user: str = "", password: str | None = None,
+                 stream_timeout_s: float = 10.0):
         if max_failures < 1:
             raise ValueError(f"max_failures = {max_failures} must be >= 1")
         if reconnect_interval_s <= 0:
             raise ValueError(f"reconnect_interval_s = {reconnect_interval_s} must be > 0")
         if fourcc is not None and len(fourcc) != 4:
             raise ValueError(f"fourcc {fourcc!r} must be 4 characters, e.g. 'MJPG' or 'YUYV'")
-        self.source = source
-        self.name = name or _describe(source)  # `name`: how errors show a URL that holds a password
+        if stream_timeout_s <= 0:
+            raise ValueError(f"stream_timeout_s = {stream_timeout_s} must be > 0")
+        self._stream = is_network_url(source)
+        self._credentials: tuple[str, str | None] = (user, password)
+        if self._stream:
+            source, in_user, in_password = split_credentials(str(source))
+            self._credentials = (user or in_user, password if password is not None else in_password)
+        elif user or password is not None:
+            raise ValueError(f"{_describe(source)}: a user and password are only for a network stream URL")
+        self.source = source  # never with the password: errors, names and logs show this one
+        self.stream_timeout_s = stream_timeout_s
+        self.name = name or _describe(source)
         self.settings = {"width": width, "height": height, "fps": fps, "fourcc": fourcc}
         self.max_failures = max_failures
         self.reconnect_interval_s = reconnect_interval_s
@@ -118,7 +136,7 @@ class OpenCVCamera(ReaderThreadSource):
 
     # ------------------------------------------------------------------ device handling
     def _open(self) -> Any:
-        cap = cv2.VideoCapture(self.source, self.backend)
+        cap = self._open_stream() if self._stream else cv2.VideoCapture(self.source, self.backend)
         if not cap.isOpened():
             cap.release()
             return None
@@ -135,6 +153,22 @@ class OpenCVCamera(ReaderThreadSource):
         file_fps = cap.get(cv2.CAP_PROP_FPS)
         self._period_s = 1.0 / file_fps if file_fps and 0 < file_fps < 1000 else 1.0 / 30.0
         return cap
+
+    def _open_stream(self) -> Any:
+        """A network stream, with the timeouts FFmpeg honours; with credentials, OpenCV's log is off
+        meanwhile: OPENCV_VIDEOIO_DEBUG would print the URL they are in ("trying capture filename=…")."""
+        timeout_ms = int(self.stream_timeout_s * 1000)
+        params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, timeout_ms, cv2.CAP_PROP_READ_TIMEOUT_MSEC, timeout_ms]
+        url = with_credentials(str(self.source), *self._credentials)
+        if url == self.source:
+            return cv2.VideoCapture(url, self.backend, params)
+        with _OPENCV_LOG_LOCK:
+            before = cv2.utils.logging.getLogLevel()
+            cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+            try:
+                return cv2.VideoCapture(url, self.backend, params)
+            finally:
+                cv2.utils.logging.setLogLevel(before)
 
     def _run(self) -> None:
         try:
@@ -160,6 +194,7 @@ class OpenCVCamera(ReaderThreadSource):
                     self.reconnects += 1
                     failures = 0
                 continue
+            started = time.monotonic()
             ok, image = self._cap.read()
             if ok and image is not None and image.size:
                 failures = 0
@@ -169,10 +204,13 @@ class OpenCVCamera(ReaderThreadSource):
                     self._stop.wait(max(0.0, next_due - time.monotonic()))
                 continue
             failures += 1
-            if failures >= self.max_failures:
+            hung = self._stream and time.monotonic() - started >= 0.9 * self.stream_timeout_s
+            if hung or failures >= self.max_failures:  # a hang is lost now, not after N more timeouts
+                what = (f"no frame for {self.stream_timeout_s:g} s" if hung
+                        else f"{failures} consecutive reads failed")
                 self._frames.fail(CameraLost(
-                    f"{self.name}: {failures} consecutive reads failed; the camera is lost (retrying "
-                    f"every {self.reconnect_interval_s:g} s): {_open_fix(self.source)}"))
+                    f"{self.name}: {what}; the camera is lost (retrying every "
+                    f"{self.reconnect_interval_s:g} s): {_open_fix(self.source)}"))
                 self._cap.release()
                 self._cap = None
             else:

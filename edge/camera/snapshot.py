@@ -63,37 +63,3 @@ class SnapshotCamera(FrameSource):
 
     def close(self) -> None:
         pass
-
-
-def open_onvif_camera(link: object, password: str | None, prefer_stream: bool = True) -> FrameSource:
-    """The camera of an ONVIF mount's profile: its RTSP stream (GetStreamUri) through OpenCV, or, where
-    that does not open, its snapshots (GetSnapshotUri). `link` is the mount's `OnvifLink`."""
-    from urllib.parse import quote, urlsplit, urlunsplit
-
-    from edge.camera.capture import OpenCVCamera
-
-    address = link.address  # type: ignore[attr-defined]
-    errors = []
-    if prefer_stream:
-        try:
-            uri = link.stream_uri()  # type: ignore[attr-defined]
-        except Exception as exc:  # a camera without streams: snapshots below
-            uri, errors = "", [f"GetStreamUri: {exc}"]
-        if uri:
-            parts = urlsplit(uri)
-            if address.user and not parts.username:  # RTSP wants the credentials in the URL
-                netloc = f"{quote(address.user)}:{quote(password or '')}@{parts.netloc}"
-                uri = urlunsplit(parts._replace(netloc=netloc))
-            shown = f"camera {parts.scheme}://{parts.hostname}:{parts.port or ''}{parts.path} (ONVIF stream)"
-            try:
-                return OpenCVCamera(uri, name=shown)  # the password is in `uri`, never in `shown`
-            except CameraError as exc:
-                errors.append(str(exc))
-    try:
-        snapshot = link.snapshot_uri()  # type: ignore[attr-defined]
-    except Exception as exc:
-        errors.append(f"GetSnapshotUri: {exc}")
-        snapshot = ""
-    if not snapshot:
-        raise CameraError(f"{address.url} offers no picture this runtime can read ({'; '.join(errors)})")
-    return SnapshotCamera(snapshot, address.user, password, address.timeout_s)

@@ -324,7 +324,7 @@ def _open_camera(spec: str, mount, password_file: str | None = None):
     from edge.camera.open import open_camera
 
     if spec in ("onvif", "onvif:snapshot"):
-        from edge.camera.snapshot import open_onvif_camera
+        from edge.camera.onvif import open_onvif_camera
         from edge.frames import CameraError
         from firmware_bridge import MountError
         from firmware_bridge.onvif.address import read_password

@@ -233,7 +233,8 @@ def find_port_command(interactive: bool | None) -> None:
 @click.command("mock")
 @click.option("--bridge", type=click.Choice(["grbl", "modbus", "onvif"]), default="grbl", show_default=True,
               help="grbl: the Grbl 1.1 mock on a pty; modbus: three simulated Modbus drives; onvif: a mock "
-                   "ONVIF PTZ camera on 127.0.0.1 (an optical head over the virtual camera's scene).")
+                   "ONVIF PTZ camera on 127.0.0.1 (an optical head over the virtual camera's scene, its "
+                   "picture as snapshots and on RTSP).")
 @click.option("--transport", type=click.Choice(["rtu", "tcp"]), default="rtu", show_default=True,
               help="Modbus only: RTU on a pty, or TCP on 127.0.0.1 (an ephemeral port).")
 @click.option("--link", type=click.Path(dir_okay=False), help="Also make this symlink to the pty.")
@@ -367,7 +368,8 @@ def _serve_onvif(password_file: str | None) -> None:
         g = camera.ptz.geometry
         click.echo(f"mock ONVIF PTZ camera on {address} (pan ±1 = ±{g.pan_deg_per_unit:g} deg, tilt ±1 = "
                    f"±{g.tilt_deg_per_unit:g} deg, magnification 1 + {g.mag_max - 1:g}·z^"
-                   f"{g.zoom_exponent:g}; no RTSP: use --camera onvif:snapshot)", err=True)
+                   f"{g.zoom_exponent:g}; its picture on {camera.rtsp.url} and as snapshots: --camera "
+                   f"onvif or onvif:snapshot)", err=True)
         _wait_for_stop()
 
 

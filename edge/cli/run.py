@@ -183,6 +183,10 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
             camera = open_camera(config.camera, pose_source=_pose_source(service) if is_sim else None)
         if camera_model is None and is_sim:
             service.camera_model = camera.camera_model  # no calibration: the virtual camera's truth
+        service.camera_source = camera  # GET /v1/status: its name (never a password) and whether lost
+        log_event("camera_open", camera=camera.name)
+        if getattr(camera, "stream_error", None):  # `--camera onvif` on snapshots: say why
+            log_event("camera_stream_fallback", level="warning", camera=camera.name, why=camera.stream_error)
 
         def grab():
             # A frame exposed after this call began: one captured while the mount still moved would
@@ -202,7 +206,7 @@ def assemble(config: Any, runtime: Any = None, notifier: Any = None, *, warm: bo
 
 def _onvif_camera(service: Any, config: Any) -> Any:
     """`--camera onvif` (the profile's RTSP stream, else its snapshots) or `onvif:snapshot`."""
-    from edge.camera.snapshot import open_onvif_camera
+    from edge.camera.onvif import open_onvif_camera
     from firmware_bridge.onvif.address import read_password
 
     if config.camera not in ("onvif", "onvif:snapshot"):
@@ -349,7 +353,10 @@ def run(config_path: str | None, wait_for_port_s: float, **options: Any) -> None
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    log_event("starting", port=config.port, camera=config.camera, bundle=config.bundle, listen=config.listen)
+    from edge.camera.stream_url import redact
+
+    log_event("starting", port=config.port, camera=redact(str(config.camera)), bundle=config.bundle,
+              listen=config.listen)
     from edge.daemon.sdnotify import Notifier
 
     notifier = Notifier()

@@ -334,6 +334,10 @@ class Service(MountLink, RequestHandlers):
             out["mount"] = status.to_dict()
             out["limits"] = mount.limits.to_dict()
         out["providers"] = getattr(self.runtime, "providers_in_use", None)  # per graph (issue 16)
+        camera = getattr(self, "camera_source", None)  # set by `run` once the camera is open
+        if camera is not None:
+            out["camera"] = {"name": camera.name, "lost": bool(getattr(camera, "lost", False)),
+                             "stream_error": getattr(camera, "stream_error", None)}
         live = getattr(self, "live", None)  # `run --live`: viewers, published and dropped messages
         if live is not None:
             out["live"] = live.status()

@@ -15,7 +15,7 @@ from xml.sax.saxutils import escape, quoteattr
 from firmware_bridge.mock.onvif_soap import SoapFault, child, duration_s, number, text, utc_datetime_xml
 
 # The answers read the camera (`onvif_camera.MockOnvifCamera`: its `ptz`, `xaddr`, `services`, `utc_now`,
-# `has_ptz`, `rtsp_port`, `moving_reports`); typed loosely, as that module imports this one.
+# `has_ptz`, `stream_url`, `moving_reports`); typed loosely, as that module imports this one.
 MockOnvifCamera = Any
 SPACE = "http://www.onvif.org/ver10/tptz/"
 ABS_PT = SPACE + "PanTiltSpaces/PositionGenericSpace"
@@ -148,9 +148,9 @@ def get_snapshot_uri(cam: MockOnvifCamera, body: Any) -> str:
 
 def get_stream_uri(cam: MockOnvifCamera, body: Any) -> str:
     _profile_token(body)
-    # No RTSP server runs here: the URI names a loopback port nobody listens on, so a client that
-    # tries the stream is refused at once and falls back to snapshots.
-    return _media_uri("trt:GetStreamUriResponse", f"rtsp://127.0.0.1:{cam.rtsp_port}/main")
+    # the mock's RTSP server; without one, a loopback port nobody listens on (a client is refused at
+    # once and falls back to snapshots)
+    return _media_uri("trt:GetStreamUriResponse", cam.stream_url)
 
 
 # ---- PTZ service ----------------------------------------------------------------------------------

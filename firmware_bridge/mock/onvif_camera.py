@@ -17,8 +17,12 @@ keeps the connections but answers nothing until `unmute()`: a pulled network cab
     camera = MockOnvifCamera(password="secret", picture=render).start()
     open_mount(f"onvif://admin@127.0.0.1:{camera.port}", bridge="onvif", password_file=...)
 
-`eyevla-edge mock --bridge onvif` runs one with the virtual camera's picture. No RTSP server:
-GetStreamUri names a loopback port nobody listens on.
+The same picture streams over RTSP (`rtsp_server.MockRtspServer`, RTP/JPEG over TCP, Digest auth with
+the camera's user and password), at the URI GetStreamUri answers: `rtsp://127.0.0.1:RTSP_PORT/main`.
+`stop()`/`start()` and `mute()` take the stream with them; `camera.rtsp.stop()` ends the stream alone.
+Without a picture, or with `stream=False`, GetStreamUri names a loopback port nobody listens on.
+
+`eyevla-edge mock --bridge onvif` runs one with the virtual camera's picture.
 """
 
 from __future__ import annotations
@@ -34,9 +38,11 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+from firmware_bridge.mock.loopback_server import KeepsConnections
 from firmware_bridge.mock.onvif_answers import ANSWERS, DEVICE, MEDIA, PTZ, UNAUTHENTICATED
 from firmware_bridge.mock.onvif_ptz import Geometry, OpticalPtz, Speeds
 from firmware_bridge.mock.onvif_soap import SoapFault, check_token, envelope, fault_envelope, parse_request
+from firmware_bridge.mock.rtsp_server import MockRtspServer
 
 log = logging.getLogger(__name__)
 
@@ -47,11 +53,13 @@ Picture = Callable[[float, float, float], bytes]
 class MockOnvifCamera:
     """One mock camera. `password=None`: no authentication. `clock_offset_s`: the camera's clock is this
     far ahead of ours (a skewed clock fails the digest, as on real cameras). `has_ptz=False`: a fixed
-    camera (no PTZ service, no PTZ profile)."""
+    camera (no PTZ service, no PTZ profile). `stream_fps`: frames a second on RTSP. `stream_uri`: what
+    GetStreamUri answers instead of the mock's own stream (a test's URI that does not answer)."""
 
     def __init__(self, *, user: str = "admin", password: str | None = None, port: int = 0,
                  geometry: Geometry | None = None, speeds: Speeds | None = None,
-                 picture: Picture | None = None, clock_offset_s: float = 0.0, has_ptz: bool = True) -> None:
+                 picture: Picture | None = None, clock_offset_s: float = 0.0, has_ptz: bool = True,
+                 stream: bool = True, stream_fps: float = 10.0, stream_uri: str | None = None) -> None:
         self.user, self.password = user, password
         self.ptz = OpticalPtz(geometry or Geometry(), speeds or Speeds())
         self.picture = picture
@@ -61,7 +69,11 @@ class MockOnvifCamera:
         self.refused = 0  # requests refused for authentication
         self.moving_reports = 0  # GetStatus answers that said MOVING
         self.port = port
-        self.rtsp_port = _closed_port()
+        self.rtsp = (MockRtspServer(self._stream_frame, user=user, password=password, fps=stream_fps)
+                     if picture is not None and stream else None)
+        self._closed_rtsp_port = _closed_port()
+        self.stream_uri = stream_uri
+        self._rendered: tuple[tuple[float, float, float], bytes] | None = None
         self._server: _Server | None = None
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
@@ -80,6 +92,8 @@ class MockOnvifCamera:
             self._thread = threading.Thread(target=self._server.serve_forever, name=f"onvif-mock-{self.port}",
                                             daemon=True)
             self._thread.start()
+        if self.rtsp is not None:
+            self.rtsp.start()
         return self
 
     def stop(self) -> None:
@@ -92,15 +106,21 @@ class MockOnvifCamera:
             server.cut()
             if thread is not None:
                 thread.join(timeout=5)
+        if self.rtsp is not None:
+            self.rtsp.stop()
 
     close = stop
 
     def mute(self) -> None:
-        """Hold every request unanswered (until `unmute()` or `stop()`)."""
+        """Hold every request unanswered and send no frames (until `unmute()` or `stop()`)."""
         self._answering.clear()
+        if self.rtsp is not None:
+            self.rtsp.mute()
 
     def unmute(self) -> None:
         self._answering.set()
+        if self.rtsp is not None:
+            self.rtsp.unmute()
 
     def wait_until_answering(self) -> bool:
         """Block a request while muted; False when the camera stopped meanwhile (answer nothing)."""
@@ -120,6 +140,13 @@ class MockOnvifCamera:
         return self._server is not None
 
     # ---- what the answers need ---------------------------------------------------------------------
+    @property
+    def stream_url(self) -> str:
+        """What GetStreamUri answers: the mock's stream, or a loopback port nobody listens on (no stream)."""
+        if self.stream_uri is not None:
+            return self.stream_uri
+        return self.rtsp.url if self.rtsp is not None else f"rtsp://127.0.0.1:{self._closed_rtsp_port}/main"
+
     def xaddr(self, path: str) -> str:
         return f"http://127.0.0.1:{self.port}/onvif/{path}"
 
@@ -162,6 +189,15 @@ class MockOnvifCamera:
             return 503, b"this mock camera was started without a picture", "text/plain"
         pan, tilt, magnification = self.ptz.physical_pose()
         return 200, self.picture(pan, tilt, magnification), "image/jpeg"
+
+    def _stream_frame(self) -> bytes:
+        """The RTSP stream's next frame: the picture at the head's pose now (rendered again only when
+        the pose changed: a still camera costs nothing)."""
+        pose = self.ptz.physical_pose()
+        if self._rendered is None or self._rendered[0] != pose:
+            assert self.picture is not None
+            self._rendered = (pose, self.picture(*pose))
+        return self._rendered[1]
 
     def _basic_ok(self, authorization: str) -> bool:
         scheme, _, value = authorization.partition(" ")
@@ -211,38 +247,8 @@ class _Handler(http.server.BaseHTTPRequestHandler):
         log.debug("onvif mock: " + format, *args)
 
 
-class _Server(socketserver.ThreadingMixIn, http.server.HTTPServer):
-    """Keeps its open connections, so `cut()` can end the keep-alive ones too (a camera that goes away
-    answers nothing more, not even on a connection the client opened before)."""
-
-    daemon_threads = True
-    allow_reuse_address = True  # a restart binds the same port while old connections linger in TIME_WAIT
-    block_on_close = False
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self._open: set[socket.socket] = set()
-        self._open_lock = threading.Lock()
-
-    def process_request(self, request: Any, client_address: Any) -> None:
-        with self._open_lock:
-            self._open.add(request)
-        super().process_request(request, client_address)
-
-    def shutdown_request(self, request: Any) -> None:
-        with self._open_lock:
-            self._open.discard(request)
-        super().shutdown_request(request)
-
-    def cut(self) -> None:
-        with self._open_lock:
-            sockets, self._open = list(self._open), set()
-        for sock in sockets:
-            try:
-                sock.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            sock.close()
+class _Server(KeepsConnections, socketserver.ThreadingMixIn, http.server.HTTPServer):
+    """The SOAP server; `cut()` ends the keep-alive connections too (`loopback_server`)."""
 
 
 def _closed_port() -> int:

@@ -156,7 +156,8 @@ def unused_tcp_port_onvif():
 
 
 def test_the_camera_falls_back_from_a_stream_that_does_not_open_to_snapshots(mount):
-    from edge.camera.snapshot import SnapshotCamera, open_onvif_camera
+    from edge.camera.onvif import open_onvif_camera
+    from edge.camera.snapshot import SnapshotCamera
 
     camera = open_onvif_camera(mount.link, PASSWORD, prefer_stream=True)  # the peer runs no RTSP server
     assert isinstance(camera, SnapshotCamera)

@@ -1,6 +1,8 @@
-"""`eyevla-edge run --bridge onvif --port onvif://… --camera onvif:snapshot` on the virtual ONVIF camera
-(ipycam, its own process on loopback) with the reference model: a look moves the camera as decided,
-read back from the camera itself; a wrong password stops start-up with a clear error."""
+"""`eyevla-edge run --bridge onvif --port onvif://… --camera onvif` on the virtual ONVIF camera (ipycam,
+its own process on loopback) with the reference model: the picture comes from the stream at the URI
+ipycam's GetStreamUri answers (served there by our mock RTSP server: ipycam's own needs ffmpeg), or,
+without one, from its snapshots; a look moves the camera as decided, read back from the camera itself;
+a wrong password stops start-up with a clear error."""
 
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ def _config(peer, password_file: Path, **overrides):
         "port": peer.url,
         "bridge": "onvif",
         "password_file": str(password_file),
-        "camera": "onvif:snapshot",
+        "camera": "onvif",
         "bundle": "reference",
         "listen": "127.0.0.1:0",
         "start_pose": "current",
@@ -33,18 +35,25 @@ def _config(peer, password_file: Path, **overrides):
     return load_config(None, values, default_path=Path("/nonexistent/edge.toml"))
 
 
-def test_a_look_moves_the_onvif_camera_as_decided(tmp_path, monkeypatch):
+@pytest.mark.parametrize("rtsp", [True, False], ids=["stream", "snapshots"])
+def test_a_look_moves_the_onvif_camera_as_decided(tmp_path, monkeypatch, rtsp):
     from edge.cli.run import assemble
     from edge.daemon.api import ApiClient
 
     monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path))
     (tmp_path / "pw").write_text(PASSWORD + "\n")
-    with running_peer(tmp_path) as peer:
+    with running_peer(tmp_path, rtsp=rtsp) as peer:
         daemon = assemble(_config(peer, tmp_path / "pw"))
         try:
-            got = ApiClient(daemon.server.address, timeout_s=120).look("Where is the red block?")
+            client = ApiClient(daemon.server.address, timeout_s=120)
+            camera = client.call("GET", "/v1/status")["camera"]
+            got = client.look("Where is the red block?")
         finally:
             daemon.stop()
+        if rtsp:  # ipycam's answer, not ours: rtsp://127.0.0.1:PORT/video_main
+            assert camera["name"].endswith("/video_main (ONVIF stream)") and camera["stream_error"] is None
+        else:
+            assert camera["name"].startswith("snapshot ") and "could not open" in camera["stream_error"]
         assert got["executed"]
         final, ptz = got["final_pose"], peer.ptz()
         # the default linear map: pan ±170° and tilt ±45° over [-1, 1], zoom 0..900 units over [0, 1]

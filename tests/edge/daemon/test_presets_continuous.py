@@ -132,7 +132,7 @@ def test_bad_continuous_requests_are_400(grbl, body):
 # ---------------------------------------------------------------------- the virtual ONVIF camera
 @pytest.fixture
 def onvif(tmp_path, monkeypatch):
-    from edge.camera.snapshot import open_onvif_camera
+    from edge.camera.onvif import open_onvif_camera
     from firmware_bridge import open_mount
 
     monkeypatch.setenv("EYEVLA_ONVIF_PASSWORD", PASSWORD)
