@@ -65,11 +65,13 @@ def test_a_stream_with_digest_auth_delivers_frames_that_follow_the_picture(strea
     assert PASSWORD not in camera.name and PASSWORD not in str(camera.source)
 
 
-def test_a_wrong_password_is_a_clear_error_that_does_not_show_it(stream):
+def test_a_wrong_password_is_a_clear_error_that_does_not_show_it(stream, capfd):
     with pytest.raises(CameraError) as info:
         OpenCVCamera(stream.url, user="admin", password="not-the-one", stream_timeout_s=5)
     message = str(info.value)
     assert stream.url in message and "credentials" in message and "not-the-one" not in message
+    printed = capfd.readouterr()  # what OpenCV and FFmpeg wrote to the process's stdout and stderr
+    assert "not-the-one" not in printed.out + printed.err
     assert stream.refused >= 1 and "PLAY" not in stream.requests
 
 
