@@ -55,8 +55,8 @@ SWITCH_LAYOUT, SWITCH_TRIP_PAN = "-165,180", -168.0
 class Peer:
     """The board (grbl_sim behind socat) and the cable (a socat relay to `port`)."""
 
-    def __init__(self, exe: str, work: Path, switch: str = "-178,180"):
-        self.exe, self.work, self.switch = exe, work, switch
+    def __init__(self, exe: str, work: Path, switch: str = "-178,180", capture: bool = False):
+        self.exe, self.work, self.switch, self.capture = exe, work, switch, capture
         self.board_link, self.port = str(work / "board"), str(work / "ttyGRBL")
         self.board = self.cable = None
 
@@ -73,8 +73,10 @@ class Peer:
         self.board = None
 
     def plug(self) -> None:
-        self.cable = subprocess.Popen(["nice", "-n", "19", "socat", f"{self.board_link},raw,echo=0",
-                                       f"pty,raw,echo=0,link={self.port}"], stderr=subprocess.DEVNULL)
+        dump = ["-x", "-v"] if self.capture else []  # every byte, timed: "> " from the board, "< " to it
+        err = open(self.work / "capture.txt", "ab") if self.capture else subprocess.DEVNULL  # noqa: SIM115
+        self.cable = subprocess.Popen(["nice", "-n", "19", "socat", *dump, f"{self.board_link},raw,echo=0",
+                                       f"pty,raw,echo=0,link={self.port}"], stderr=err)
         wait_for(lambda: os.path.exists(self.port), 10, "the cable's pty")
 
     def unplug(self) -> None:
@@ -445,21 +447,21 @@ def trip_switch(peer: Peer, d: Daemon, mon: Monitor) -> dict:
     """A move beyond the far pan switch (`--switch-faults` puts it at -165, inside the soft limits, with
     hard limits on): the daemon must report the ALARM, refuse the next move with a fix, and recover by
     the homing its fix names (POST /v1/home: a back-off from the switch, then the cycle)."""
+    lost_before, t_move = d.log_text().count("event=mount_lost"), time.monotonic()
     code, body = d.post("/v1/move", {"pan_deg": SWITCH_TRIP_PAN})
     t0 = time.monotonic()  # recovery counts from the alarm's answer
     mount = d.get("/v1/status")[1].get("mount") or {}
     x, pins = peer.mechanics()
     refused, why = d.post("/v1/move", {"pan_deg": 0.0})
-    mon.homing_requested = True
-    t_home = time.monotonic()
+    mon.homing_requested, t_home = True, time.monotonic()
     try:
         homed, _ = d.post("/v1/home", {}, timeout=300)
     finally:
         mon.homing_requested = False
-    home_s = time.monotonic() - t_home
-    x_after, _ = peer.mechanics()
-    alarm = code == 502 and body.get("error") == "alarm" and "ALARM:1" in body.get("message", "")
-    return {"alarm_502": alarm,
+    home_s, (x_after, _), message = time.monotonic() - t_home, peer.mechanics(), body.get("message", "")
+    alarm = code == 502 and body.get("error") == "alarm" and "ALARM:1" in message
+    return {"alarm_502": alarm, "silent_lock": "no status reply" in message, "move_s": t0 - t_move,
+            "link_lost": d.log_text().count("event=mount_lost") > lost_before,  # issue 32's last round
             "status_alarm": mount.get("state") == "Alarm" or "ALARM" in str(mount.get("alarm")),
             "stopped_at_x": x, "pins": pins,
             "next_move_refused_with_fix": refused == 409 and "/v1/home" in why.get("fix", ""),
@@ -478,9 +480,9 @@ def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float, swit
     kinds = [k for k in kinds if k in only] if only else kinds
     counts = {k: 0 for k in ("looks", "looks_ok", "moves", "moves_ok", *kinds,
                              "noticed_within_2_s", "recoveries", "late_recoveries", "failed_recoveries")}
-    counts.update({k: 0 for k in ("switch_alarm_reported", "switch_move_refused_with_fix",
-                                  "switch_rehomed")} if switch else {})
-    trip_x: list[float] = []
+    counts.update({f"switch_{k}": 0 for k in ("alarm_reported", "move_refused_with_fix", "rehomed",
+                                              "silent_lock", "link_lost")} if switch else {})
+    trip_x, trip_answer_s = [], []  # where each trip stopped, when its move answered (from its start)
     worst: dict[str, float] = {}
     worst_notice = 0.0
     mon = Monitor(d)
@@ -493,9 +495,11 @@ def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float, swit
             if fault == "switch":
                 trip = trip_switch(peer, d, mon)
                 counts["switch_alarm_reported"] += trip["alarm_502"] and trip["status_alarm"]
-                counts["switch_move_refused_with_fix"] += trip["next_move_refused_with_fix"]
-                counts["switch_rehomed"] += trip["home_200"]
+                for key, field in (("move_refused_with_fix", "next_move_refused_with_fix"),
+                                   ("rehomed", "home_200"), ("silent_lock",) * 2, ("link_lost",) * 2):
+                    counts[f"switch_{key}"] += trip[field]
                 trip_x.append(trip["stopped_at_x"])
+                trip_answer_s.append(round(trip["move_s"], 1))
             elif fault in ("cable", "reset"):
                 peer.unplug()
                 worst_notice = max(worst_notice, await_notice(d, counts))
@@ -524,7 +528,7 @@ def soak(peer: Peer, d: Daemon, n: int, rng: random.Random, ready_s: float, swit
         mon.running = False
         mon.join()
     return {**counts, "worst_notice_s": round(worst_notice, 2), "worst_recovery_s": worst,
-            **({"switch_stopped_at_x": trip_x} if switch else {}),
+            **({"switch_stopped_at_x": trip_x, "switch_move_answered_s": trip_answer_s} if switch else {}),
             "status_samples": mon.samples, "outside_limits": mon.outside,
             "moves_while_unhomed": mon.unhomed_moves, "notes": mon.notes[:5]}
 
@@ -543,6 +547,7 @@ def main() -> int:
     ap.add_argument("--switch-faults", action="store_true",
                     help=f"the far pan switch at {SWITCH_LAYOUT.split(',')[0]} (inside the soft limits) and "
                          "$21=1: the soak trips it, and the switchloop scenario runs")
+    ap.add_argument("--capture", action="store_true", help="every byte to and from the board: capture.txt")
     args = ap.parse_args()
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # clean up the peer and the daemon
     if not os.access(args.exe, os.X_OK) or shutil.which("socat") is None:
@@ -550,7 +555,7 @@ def main() -> int:
         return 2
     work = Path(tempfile.mkdtemp(prefix="grbl-peer-link-"))
     (work / "state").mkdir()
-    peer = Peer(args.exe, work, SWITCH_LAYOUT if args.switch_faults else "-178,180")
+    peer = Peer(args.exe, work, SWITCH_LAYOUT if args.switch_faults else "-178,180", args.capture)
     d = Daemon(peer, work, free_port())
     try:
         peer.power_on()

@@ -8,7 +8,16 @@ only where the homing proof is gone (the board was reset or power-cycled; `home_
 that to the user). Every change is an event: logged, counted in /metrics
 (`eyevla_mount_events_total{event=...}`) and listed in /v1/status (`link.events`).
 
-Stages: opening, homing, warming (start-up); ready; lost, reconnecting, rehoming; stopping.
+A re-homing that fails with the link up (a firmware alarm: a switch not found, a jammed axis) is not
+a lost link: the board answers, but nothing can move. The daemon then says so (/healthz 503 with the
+firmware's error, stage `homing_failed`) and tries the cycle again REHOME_ATTEMPTS times in all, with
+a growing wait between (`Backoff`: REHOME_FIRST_S doubling): a reset that came with a glitch homes on
+the next try. A fault that is still there after them is mechanical or wiring, and driving into it
+again and again is what a robot must not do: stage `needs_home`, 503 until a `POST /v1/home`
+succeeds (someone looked). The attempts count until a homing succeeds, across reconnects.
+
+Stages: opening, homing, warming (start-up); ready; lost, reconnecting, rehoming, homing_failed,
+needs_home; stopping.
 """
 
 from __future__ import annotations
@@ -23,7 +32,11 @@ from firmware_bridge import ConnectionLost, Mount, MountError
 from firmware_bridge.watchdog import Backoff, LinkWatchdog
 
 STARTING = ("opening", "homing", "warming")
+HOMING_FAILED = ("homing_failed", "needs_home")  # connected, unhomed, 503 until a homing succeeds
 EVENTS_KEPT = 20
+# automatic re-homing cycles after a failed one (in all, until one succeeds), and the waits between
+REHOME_ATTEMPTS = 3
+REHOME_FIRST_S, REHOME_MAX_S = 5.0, 20.0
 
 
 class MountLink:
@@ -38,6 +51,10 @@ class MountLink:
         self._backoff = Backoff()
         self._next_attempt = 0.0
         self._reconnect_attempts = 0
+        self._rehome_backoff = Backoff(REHOME_FIRST_S, REHOME_MAX_S)
+        self._rehome_failures = 0  # failed re-homings since the last homing that succeeded
+        self._rehome_at: float | None = None  # when the next automatic attempt is due (homing_failed)
+        self._rehome_error: str | None = None
         self._stage_since = time.monotonic()
         self.watchdog = LinkWatchdog(lambda: self._mount, self._on_link_lost)
         self.metrics._help.update({
@@ -73,9 +90,18 @@ class MountLink:
         return out
 
     def link_status(self) -> dict[str, Any]:
-        """The `link` section of /v1/status: stage, its progress, reconnect attempts, recent events."""
-        return {**self._progress(), "connected": self._mount is not None,
-                "reconnect_attempts": self._reconnect_attempts, "events": list(self.events)}
+        """The `link` section of /v1/status: stage, its progress, reconnect attempts, the failed
+        re-homing (when the stage is homing_failed or needs_home), recent events."""
+        out = {**self._progress(), "connected": self._mount is not None,
+               "reconnect_attempts": self._reconnect_attempts, "events": list(self.events)}
+        if self.stage in HOMING_FAILED:
+            out["homing_failed"] = self._rehome_state()
+        return out
+
+    def _rehome_state(self) -> dict[str, Any]:
+        retry = None if self._rehome_at is None else round(max(self._rehome_at - time.monotonic(), 0.0), 1)
+        return {"error": self._rehome_error, "attempts": self._rehome_failures,
+                "max_attempts": REHOME_ATTEMPTS, "retry_in_s": retry}
 
     def health(self) -> dict[str, Any]:
         """/healthz's body: ok only when the loop runs, the mount is connected and no homing runs."""
@@ -88,6 +114,15 @@ class MountLink:
                         fix="wait: the daemon is starting (GET /v1/status shows the stage)"
                             if self.stage in STARTING else "wait: homing again after the board was reset")
             body["loop_ok"] = self.stage not in STARTING and loop_ok
+            return body
+        if loop_ok and connected and self.stage in HOMING_FAILED:
+            state = self._rehome_state()
+            retry = state["retry_in_s"]
+            body.update(reason=f"homing failed: {self._rehome_error}", homing_failed=state,
+                        fix=(f"the daemon homes again in {retry:g} s (attempt {state['attempts'] + 1} of "
+                             f"{REHOME_ATTEMPTS}); POST /v1/home tries at once" if retry is not None else
+                             f"{REHOME_ATTEMPTS} homing cycles failed: check the limit switches, their "
+                             "wiring and that nothing blocks an axis, then POST /v1/home"))
             return body
         if loop_ok and not connected:
             body.update(reason=f"the mount is disconnected ({self._mount_lost or 'lost'})",
@@ -136,13 +171,38 @@ class MountLink:
         if homed:
             self.link_event("homing_proof_kept", port=mount.port, why=mount.reference_note)
         elif self.config.home_on_start != "never":
+            if self._rehome_failures >= REHOME_ATTEMPTS:  # no more automatic cycles: a person must look
+                self._rehome_at = None
+                self.set_stage("needs_home")
+                return
             self._rehome(mount)
-        self.set_stage("ready" if self._mount is mount else "lost")  # lost again while re-homing
+            return
+        self.set_stage("ready")
+
+    def _rehome_if_due(self) -> None:
+        """The next automatic attempt after a failed re-homing, when its wait is over."""
+        mount = self._mount
+        if (mount is None or self.stage != "homing_failed" or self._rehome_at is None
+                or time.monotonic() < self._rehome_at or self._closing.is_set()):
+            return
+        self._rehome(mount)
+
+    def homing_succeeded(self) -> None:
+        """A homing of every axis succeeded (here or by POST /v1/home): the failures are forgotten and a
+        daemon that waited for it (homing_failed, needs_home; lost, when `home` reopened) is ready."""
+        self._rehome_failures, self._rehome_at, self._rehome_error = 0, None, None
+        self._rehome_backoff.reset()
+        if self.stage in (*HOMING_FAILED, "lost", "reconnecting", "rehoming"):
+            self.set_stage("ready")
 
     def _rehome(self, mount: Mount) -> None:
+        """One re-homing cycle; the stage after it: ready, lost (the link went), homing_failed/needs_home."""
         self.set_stage("rehoming", float(mount.homing_deadline()))
+        self._rehome_at = None
         self.link_event("homing", reason="reconnect: the homing proof is gone (the board was reset or "
-                                         "power-cycled)")
+                                         "power-cycled)" if not self._rehome_failures else
+                                         f"retry {self._rehome_failures + 1} of {REHOME_ATTEMPTS} after a "
+                                         "failed homing")
         t0 = time.monotonic()
         try:
             deadline = self._floored(mount.homing_deadline())
@@ -150,11 +210,31 @@ class MountLink:
                 pose = mount.home(timeout=deadline)
             pose = self._to_home_pose(mount) or pose
         except ConnectionLost as exc:  # the link failed under the cycle: lost again, the loop retries
-            self.link_event("rehome_failed", level="error", error=str(exc))
+            self.link_event("rehome_failed", level="error", error=str(exc), link_lost=True)
             if self._mount is mount:
                 self._mark_lost(str(exc))
+            else:
+                self.set_stage("lost")
             return
-        except MountError as exc:
-            self.link_event("rehome_failed", level="error", error=str(exc))
+        except MountError as exc:  # the board answers but cannot home: not healthy, retried (bounded)
+            self._rehome_failed(mount, exc)
             return
         self.link_event("homed", ms=(time.monotonic() - t0) * 1000, pose=pose_text(pose), reason="reconnect")
+        if self._mount is mount:  # else lost right after the cycle: the stage stays lost
+            self.homing_succeeded()
+
+    def _rehome_failed(self, mount: Mount, exc: MountError) -> None:
+        self._rehome_failures += 1
+        self._rehome_error = str(exc)
+        retry_in = None
+        if self._rehome_failures < REHOME_ATTEMPTS:
+            retry_in = self._rehome_backoff.next_delay_s()
+            self._rehome_at = time.monotonic() + retry_in
+        self.link_event("rehome_failed", level="error", error=str(exc), link_lost=False,
+                        attempt=self._rehome_failures, retry_in_s=retry_in)
+        if self._mount is not mount:  # lost meanwhile (the watchdog): the reconnect comes first
+            return
+        if retry_in is None:
+            self.link_event("needs_home", level="error", attempts=self._rehome_failures,
+                            fix="check the limit switches and the axes, then POST /v1/home")
+        self.set_stage("homing_failed" if retry_in is not None else "needs_home")

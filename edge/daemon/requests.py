@@ -109,6 +109,7 @@ class RequestHandlers:
             target = mount.limits.clamp(Pose(*self.config.home_pose))
             self._extend(job, self._floored(mount.move_deadline(target, pose)))
             pose = self._to_home_pose(mount) or pose
+            self.homing_succeeded()  # a daemon that waited for this (needs_home, lost) is ready again
         log_event("homed", id=job.id, reopened=reopened, pose=pose_text(pose))
         return {"homed": mount.homed, "pose": pose.to_dict(), "reopened": reopened,
                 "timings_ms": {"total": ms_since(t0)}}

@@ -386,6 +386,7 @@ class Service(MountLink, RequestHandlers):
         while not self._closing.is_set():
             self._beat()
             self._reconnect_if_due()
+            self._rehome_if_due()
             try:
                 job = self._queue.get(timeout=0.5 if self._mount is not None else 0.25)
             except queue.Empty:

@@ -43,6 +43,9 @@ from firmware_bridge.mount import AXES, Pose
 
 log = logging.getLogger(__name__)
 
+# After an alarm, the wait for the banner before one more reset (the banner follows within ~50 ms)
+RESET_RESEND_S = 0.5
+
 
 class GrblSession:
     """Line handling, one exchange and the alarm recovery of a `GrblMount` (a mixin)."""
@@ -217,6 +220,12 @@ class GrblSession:
         """Ask `?` until a status report comes (bounded retries, doubling wait)."""
         with self._io:
             self._check_link()
+            if self._needs_recovery and not self._recovering:
+                # an alarm another exchange read (the watchdog's probe): a critical lock answers no
+                # `?`, so polling it would only run out the retries; reset it first
+                self._recover()
+                assert self._status_after_recovery is not None
+                return self._status_after_recovery
             waited = 0.0
             for attempt in range(self.retries):
                 self._write(RT_STATUS)
@@ -241,11 +250,15 @@ class GrblSession:
             )
 
     def _recover(self) -> None:
-        """After an alarm: reset when Grbl asks for it, wait for the banner, re-read the position."""
+        """After an alarm: reset when Grbl asks for it, wait for the banner, re-read the position.
+        A recovery that fails leaves `_needs_recovery` set: the next exchange tries it again."""
         self._needs_recovery = False
         self._recovering = True
         try:
             self._status_after_recovery = self._reset_after_alarm()
+        except FirmwareAlarm:
+            self._needs_recovery = True
+            raise
         finally:
             self._recovering = False
 
@@ -255,23 +268,45 @@ class GrblSession:
     def _reset_after_alarm(self) -> StatusReport:
         code = self._alarm_code
         deadline = time.monotonic() + self.reply_timeout_s
+        resets = 0
+        next_reset = deadline  # other alarms restart Grbl by themselves: a reset only if they do not
         if code in CRITICAL_ALARMS:
-            # Grbl ignores a reset sent before it prints "[MSG:Reset to continue]"
+            # Grbl ignores a reset sent before it prints "[MSG:Reset to continue]" (it clears the
+            # reset flag right after printing it), so wait for the message, then reset
             while not self._reset_msg_seen and self._pump_one(deadline) is not None:
                 pass
             self._expect_reset = True
             self._write(RT_RESET)
-        for attempt in range(2):
-            while self._awaiting_banner and self._pump_one(deadline) is not None:
+            resets, next_reset = 1, time.monotonic() + RESET_RESEND_S
+        give_up = max(deadline, time.monotonic()) + self.reply_timeout_s
+        # A reset may still be lost: on the real-Grbl peer one in five sent within ~10 ms of the
+        # message was (docs/guide.md, "after a hard limit"), and the lock then lasts until the
+        # next. The banner follows a reset within ~50 ms, so one more every RESET_RESEND_S.
+        while True:
+            while self._awaiting_banner and self._pump_one(min(next_reset, give_up)) is not None:
                 pass
             if not self._awaiting_banner:
                 break
-            if attempt == 0:  # the message or the banner got lost: one more reset
-                self._expect_reset = True
-                self._write(RT_RESET)
-                deadline = time.monotonic() + self.reply_timeout_s
-        else:
-            raise MountTimeout(f"{self.port} did not restart after ALARM:{code}", port=self.port)
+            if time.monotonic() >= give_up:
+                self._unhome()
+                self._target = None
+                raise FirmwareAlarm(
+                    f"ALARM:{code} ({describe_alarm(code or 0)}) on {self.port}: the firmware did not "
+                    f"restart after {resets} resets in {self.reply_timeout_s * 2:g} s and is still locked; "
+                    f"all axes are un-homed: home again (the next command resets it again), or "
+                    f"power-cycle the board",
+                    code=code,
+                    port=self.port,
+                )
+            self._expect_reset = True
+            self._write(RT_RESET)
+            resets, next_reset = resets + 1, time.monotonic() + RESET_RESEND_S
+        if resets > 1:  # the one before may have been taken after all: its banner is ours too
+            log.warning("%s: ALARM:%s: Grbl restarted after %d resets (the first were ignored)",
+                        self.port, code, resets)
+            self._expect_reset = True
+            self._settle(RESET_RESEND_S)
+            self._expect_reset = False
         self._settle(0.02)
         report = self._read_status()
         if code == 1:

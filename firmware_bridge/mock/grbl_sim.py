@@ -428,6 +428,9 @@ class GrblSimulator(GcodeMixin, MotionMixin):
             return  # restarting: the start-up clears the receive buffer and real-time requests
         if b == 0x18 and self._critical_msg_at is not None:
             return  # a reset before "[MSG:Reset to continue]" is ignored, as on Grbl
+        if b == 0x18 and self._critical and self.faults.lost_critical_resets > 0:
+            self.faults.lost_critical_resets -= 1
+            return
         if b == 0x18:
             self._rt.clear()  # a reset aborts everything, pending real-time requests included
             self._reset()

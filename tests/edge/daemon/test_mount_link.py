@@ -327,3 +327,81 @@ def test_a_modbus_link_that_fails_under_the_re_homing_is_reconnected_and_homed(t
     finally:
         d.stop()
         sim.stop()
+
+
+def test_a_re_homing_that_fails_with_the_link_up_is_unhealthy_retried_then_waits_for_a_home(rig):
+    """The board is back after a power cycle but its zoom motor is stalled (ALARM:9): not a lost
+    link, yet nothing can move. /healthz 503 with the firmware's error, the cycle retried with a wait
+    (bounded), then `needs_home` until POST /v1/home succeeds; never 'ready' with unhomed axes."""
+    from firmware_bridge.watchdog import Backoff
+
+    sim, d = rig
+    d.svc._rehome_backoff = Backoff(0.2, 0.4)  # the policy's shape, at test speed (5 s, 10 s live)
+    sim.faults.stalled = {"zoom"}  # its switch is never reached (the cycle homes zoom first, alone)
+    sim.unplug()
+    d.wait_health(503)
+    sim.power_cycle()
+    before = homing_lines(sim)
+    sim.replug()
+    end = time.monotonic() + 20
+    while d.svc.stage != "homing_failed" and time.monotonic() < end:
+        time.sleep(0.02)
+    status, body = d.health()
+    assert status == 503 and body["mount_connected"] is True and body["loop_ok"] is True
+    assert body["reason"].startswith("homing failed:") and "ALARM:9" in body["reason"]
+    assert "homes again in" in body["fix"] and body["homing_failed"]["attempts"] == 1
+    failed = d.client.call("GET", "/v1/status")["link"]
+    assert failed["homing_failed"]["max_attempts"] == 3 and failed["homing_failed"]["retry_in_s"] is not None
+    body = d.wait_health(503)
+    end = time.monotonic() + 30
+    while d.svc.stage != "needs_home" and time.monotonic() < end:
+        time.sleep(0.05)
+    status, body = d.health()
+    assert status == 503 and d.client.call("GET", "/v1/status")["stage"] == "needs_home"
+    assert "POST /v1/home" in body["fix"] and body["homing_failed"]["retry_in_s"] is None
+    events = d.events()
+    assert events.count("rehome_failed") == 3 and "needs_home" in events
+    assert homing_lines(sim) - before == 3  # bounded: no fourth cycle by itself
+    time.sleep(1.0)
+    assert homing_lines(sim) - before == 3
+    code, _, raw = d.client.request("POST", "/v1/move", body={"pan_deg": 5})
+    assert code == 409 and "home" in json.loads(raw)["message"]
+    sim.faults.stalled = set()  # the axis freed: someone homes it
+    assert all(d.client.call("POST", "/v1/home", {})["homed"].values())
+    assert d.health()[0] == 200 and d.svc.stage == "ready"
+    assert d.client.call("POST", "/v1/move", {"pan_deg": 5})["pose"]["pan_deg"] == pytest.approx(5.0)
+
+
+@pytest.mark.parametrize("watchdog_reads_it", [False, True], ids=["move-reads-it", "watchdog-reads-it"])
+def test_a_far_switch_trip_whose_first_resets_are_lost_answers_the_alarm_and_homes(rig, watchdog_reads_it):
+    """The real-Grbl peer lost the reset right behind "[MSG:Reset to continue]" in one trip of five:
+    the bridge sent one more a timeout later, and when that was lost too the move answered 502 "no
+    status reply" and Grbl stayed in its critical lock until the watchdog's reconnect. Now: a reset
+    again every half second, the 502 names ALARM:1, and /v1/home recovers. Also when the watchdog's
+    probe, not the move's poll, read the ALARM line (the move's poll then found a silent board)."""
+    sim, d = rig
+    sim.faults.lost_critical_resets = 3  # the old recovery sent two in all
+    out: dict = {}
+    mover = threading.Thread(target=lambda: out.update(
+        answer=d.client.request("POST", "/v1/move", body={"pan_deg": 160.0})))
+    mover.start()
+    assert sim.wait_until(lambda s: s.state == "Run", timeout=10), "the move never started"
+    mount = d.svc.mount
+    if watchdog_reads_it:
+        with mount._io:  # the move's poll waits while the watchdog's probe reads the ALARM line
+            sim.trip_limit("pan")
+            d.svc.watchdog.check_once()
+            assert mount._needs_recovery
+    else:
+        sim.trip_limit("pan")
+    mover.join(30)
+    code, _, raw = out["answer"]
+    err = json.loads(raw)
+    assert code == 502 and err["error"] == "alarm" and "ALARM:1" in err["message"], err
+    assert "no status reply" not in err["message"] and "/v1/home" in err["fix"]
+    assert sim.faults.lost_critical_resets == 0 and not sim._critical  # reset in the end, not locked
+    assert d.health()[0] == 200 and d.svc.mount is mount  # the link was never lost
+    assert d.client.call("GET", "/v1/status")["mount"]["state"] == "Alarm"
+    assert all(d.client.call("POST", "/v1/home", {})["homed"].values())
+    assert "mount_lost" not in d.events()
+    assert d.client.call("POST", "/v1/move", {"pan_deg": 5})["pose"]["pan_deg"] == pytest.approx(5.0)
