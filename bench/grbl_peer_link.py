@@ -213,7 +213,8 @@ class Daemon:
 
 
 class Monitor(threading.Thread):
-    """Samples /v1/status at 10 Hz: a pose outside the soft limits once ready, or motion while unhomed."""
+    """Samples /v1/status at 10 Hz: a pose outside the soft limits once ready, or motion while unhomed
+    (between two unhomed samples: the end of a trip, which its alarm un-homes, is not)."""
 
     def __init__(self, daemon: Daemon):
         super().__init__(daemon=True)
@@ -221,7 +222,7 @@ class Monitor(threading.Thread):
         self.homing_requested = False  # the bench's POST /v1/home runs: its back-off jog moves unhomed
         self.samples = self.outside = self.unhomed_moves = 0
         self.notes: list[str] = []
-        self._last = None
+        self._last, self._last_homed = None, True
 
     def run(self) -> None:
         while self.running:
@@ -236,11 +237,11 @@ class Monitor(threading.Thread):
                                              for k, (lo, hi) in LIMITS.items()):
                     self.outside += 1
                     self.notes.append(f"outside the limits: {pose}")
-                if (self._last is not None and settled and not homed
+                if (self._last is not None and settled and not homed and not self._last_homed
                         and any(abs(pose[k] - self._last[k]) > 1e-3 for k in LIMITS)):
                     self.unhomed_moves += 1
                     self.notes.append(f"moved while unhomed: {self._last} -> {pose}")
-                self._last = pose
+                self._last, self._last_homed = pose, homed
             else:
                 self._last = None
             time.sleep(0.1)
@@ -450,8 +451,7 @@ def trip_switch(peer: Peer, d: Daemon, mon: Monitor) -> dict:
     lost_before, t_move = d.log_text().count("event=mount_lost"), time.monotonic()
     code, body = d.post("/v1/move", {"pan_deg": SWITCH_TRIP_PAN})
     t0 = time.monotonic()  # recovery counts from the alarm's answer
-    mount = d.get("/v1/status")[1].get("mount") or {}
-    x, pins = peer.mechanics()
+    mount, (x, pins) = d.get("/v1/status")[1].get("mount") or {}, peer.mechanics()
     refused, why = d.post("/v1/move", {"pan_deg": 0.0})
     mon.homing_requested, t_home = True, time.monotonic()
     try:

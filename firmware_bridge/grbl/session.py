@@ -279,9 +279,9 @@ class GrblSession:
             self._write(RT_RESET)
             resets, next_reset = 1, time.monotonic() + RESET_RESEND_S
         give_up = max(deadline, time.monotonic()) + self.reply_timeout_s
-        # A reset may still be lost: on the real-Grbl peer one in five sent within ~10 ms of the
-        # message was (docs/guide.md, "after a hard limit"), and the lock then lasts until the
-        # next. The banner follows a reset within ~50 ms, so one more every RESET_RESEND_S.
+        # A reset may still be lost: on the real-Grbl peer 7 of 35 sent 1-16 ms after the message
+        # were (docs/guide.md, "After a hard limit"), and the lock then lasts until the next one.
+        # The banner follows a reset within ~50 ms, so one more every RESET_RESEND_S.
         while True:
             while self._awaiting_banner and self._pump_one(min(next_reset, give_up)) is not None:
                 pass

@@ -46,8 +46,8 @@ class Faults:
     mute: bool = False  # read everything, answer nothing
     switch_missing: set[str] = field(default_factory=set)  # axes whose limit switch never triggers
     stalled: set[str] = field(default_factory=set)  # axes whose motor misses every step
-    # the next N resets sent in a critical lock after its "[MSG:Reset to continue]" are lost, as
-    # about one in five right behind the message was on the real-Grbl peer (grbl-sim, a loaded host)
+    # the next N resets sent in a critical lock after its "[MSG:Reset to continue]" are lost, as 7 of
+    # 35 sent right behind the message were on the real-Grbl peer (grbl-sim, a loaded host)
     lost_critical_resets: int = 0
 
 

@@ -211,6 +211,24 @@ def test_hard_limit_alarm_mid_move_is_reported_reset_reread_and_unhomed(slow):
     assert slow.move_to(pan=170, timeout=5).pose.pan_deg == 170.0
 
 
+def test_a_hard_limit_whose_resets_are_never_taken_says_so_and_the_next_command_resets_again(slow):
+    """Resets every 0.5 s for the reply timeout after the message, then a FirmwareAlarm naming the
+    alarm (not a status timeout); the lock is remembered, so a later `home` resets it again."""
+    sim = slow.simulator
+    sim.faults.lost_critical_resets = 1000  # the board takes none
+    slow.move_to(pan=30, wait=False)
+    time.sleep(0.2)
+    sim.trip_limit("pan")
+    t0 = time.monotonic()
+    with pytest.raises(FirmwareAlarm, match=r"ALARM:1 .*did not restart after \d+ resets.*home again") as err:
+        slow.wait_idle(10)
+    assert err.value.code == 1 and time.monotonic() - t0 < 4.0  # the message, then 2 x reply_timeout_s
+    assert 1000 - sim.faults.lost_critical_resets >= 3 and sim._critical  # resent, still locked
+    sim.faults.lost_critical_resets = 0  # the board takes resets again
+    slow.home(timeout=5, to_home_pose=False)
+    assert not sim._critical and all(slow.homed.values())
+
+
 def test_alarm_while_idle_is_reported_by_status_and_blocks_moves(homed):
     homed.simulator.trip_limit("zoom")
     time.sleep(0.05)
