@@ -200,6 +200,7 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         self._feed: float | None = None
         self._reports = 0
         self.rx_overflows = 0
+        self.ignored_in_lock = 0  # bytes other than a reset sent into a critical lock (`?` polls)
         # per axis (min, max) machine mm the firmware position reached outside homing cycles
         self.extremes: list[tuple[float, float]] = [(math.inf, -math.inf)] * 3
         self.lines_received: list[str] = []  # every line executed, for tests
@@ -436,6 +437,7 @@ class GrblSimulator(GcodeMixin, MotionMixin):
             self._reset()
             return
         if self._critical:
+            self.ignored_in_lock += 1
             return  # the critical lock ignores everything but reset, status requests included
         if b in REALTIME_BYTES:
             self._rt.add(REALTIME_BYTES[b])  # acted on once the bytes of this pass are read

@@ -372,15 +372,17 @@ def test_a_re_homing_that_fails_with_the_link_up_is_unhealthy_retried_then_waits
     assert d.client.call("POST", "/v1/move", {"pan_deg": 5})["pose"]["pan_deg"] == pytest.approx(5.0)
 
 
-@pytest.mark.parametrize("watchdog_reads_it", [False, True], ids=["move-reads-it", "watchdog-reads-it"])
-def test_a_far_switch_trip_whose_first_resets_are_lost_answers_the_alarm_and_homes(rig, watchdog_reads_it):
+@pytest.mark.parametrize(("watchdog_reads_it", "lost_resets"), [(False, 3), (True, 0)],
+                         ids=["first-resets-lost", "watchdog-reads-the-alarm"])
+def test_a_far_switch_trip_answers_the_alarm_and_homes(rig, watchdog_reads_it, lost_resets):
     """The real-Grbl peer lost the reset right behind "[MSG:Reset to continue]" in one trip of five:
     the bridge sent one more a timeout later, and when that was lost too the move answered 502 "no
     status reply" and Grbl stayed in its critical lock until the watchdog's reconnect. Now: a reset
-    again every half second, the 502 names ALARM:1, and /v1/home recovers. Also when the watchdog's
-    probe, not the move's poll, read the ALARM line (the move's poll then found a silent board)."""
+    again every half second, the 502 names ALARM:1, and /v1/home recovers. And when the watchdog's
+    probe, not the move's poll, read the ALARM line, the move's poll resets the lock at once instead
+    of polling a silent board until its retries run out (the same 502 "no status reply")."""
     sim, d = rig
-    sim.faults.lost_critical_resets = 3  # the old recovery sent two in all
+    sim.faults.lost_critical_resets = lost_resets  # the old recovery sent two in all
     out: dict = {}
     mover = threading.Thread(target=lambda: out.update(
         answer=d.client.request("POST", "/v1/move", body={"pan_deg": 160.0})))
@@ -400,6 +402,7 @@ def test_a_far_switch_trip_whose_first_resets_are_lost_answers_the_alarm_and_hom
     assert code == 502 and err["error"] == "alarm" and "ALARM:1" in err["message"], err
     assert "no status reply" not in err["message"] and "/v1/home" in err["fix"]
     assert sim.faults.lost_critical_resets == 0 and not sim._critical  # reset in the end, not locked
+    assert sim.ignored_in_lock <= 1  # no `?` polls into the lock (it answers none) but one in flight
     assert d.health()[0] == 200 and d.svc.mount is mount  # the link was never lost
     assert d.client.call("GET", "/v1/status")["mount"]["state"] == "Alarm"
     assert all(d.client.call("POST", "/v1/home", {})["homed"].values())
