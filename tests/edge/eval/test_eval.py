@@ -163,7 +163,8 @@ def test_eval_cli_prints_json_and_writes_the_report(tiny_bundle_int8, tiny_bundl
     assert sum(report["misses"]["modes"].values()) == 3  # every first look in one failure mode
     assert sum(row["episodes"] for row in report["misses"]["by_size"]) == 3
     assert "## Where the misses are" in (out / "report.md").read_text()
-    assert report["options"]["input_width"] == json.loads((tiny_bundle_int8 / "preprocess.json").read_text())["width"]
+    preprocess = json.loads((tiny_bundle_int8 / "preprocess.json").read_text())
+    assert report["options"]["input_width"] == preprocess["width"]
     for name in ("hist_pan", "hist_tilt", "hist_zoom", "worst"):
         assert cv2.imread(str(out / f"{name}.png")) is not None
 
