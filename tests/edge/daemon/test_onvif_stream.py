@@ -19,6 +19,8 @@ import cv2
 import numpy as np
 import pytest
 
+from edge.daemon.logs import LOGGER_NAME
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "firmware_bridge"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "camera"))
 from onvif_mock_fixture import mock_camera, need_client, url
@@ -46,6 +48,16 @@ def _truth(camera) -> np.ndarray:
 
 
 @pytest.fixture
+def daemon_logs(caplog, monkeypatch):
+    """caplog sees the daemon's own lines, whatever an earlier test's setup_logging left: that stops
+    the daemon's logger propagating and may have raised its level."""
+    monkeypatch.setattr(logging.getLogger(LOGGER_NAME), "propagate", True)
+    caplog.set_level(logging.DEBUG)
+    caplog.set_level(logging.DEBUG, logger=LOGGER_NAME)
+    return caplog
+
+
+@pytest.fixture
 def password_file(tmp_path, monkeypatch):
     need_client()
     monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path))
@@ -54,11 +66,11 @@ def password_file(tmp_path, monkeypatch):
 
 
 def test_camera_onvif_reads_the_stream_follows_a_look_and_survives_the_stream_dying(
-        password_file, caplog, capfd):
+        password_file, daemon_logs, capfd):
     from edge.cli.run import assemble
     from edge.daemon.api import ApiClient
 
-    caplog.set_level(logging.DEBUG)
+    caplog = daemon_logs
     with mock_camera(password=PASSWORD) as camera:
         daemon = assemble(_config(camera, password_file))
         client = ApiClient(daemon.server.address, timeout_s=120)
@@ -95,11 +107,11 @@ def test_camera_onvif_reads_the_stream_follows_a_look_and_survives_the_stream_dy
     assert PASSWORD not in shown and PASSWORD.replace("/", "%2F") not in shown
 
 
-def test_a_stream_uri_that_does_not_answer_falls_back_to_snapshots_saying_why(password_file, caplog):
+def test_a_stream_uri_that_does_not_answer_falls_back_to_snapshots_saying_why(password_file, daemon_logs):
     from edge.cli.run import assemble
     from edge.daemon.api import ApiClient
 
-    caplog.set_level(logging.INFO)
+    caplog = daemon_logs
     with socket.socket() as silent:  # takes connections, answers nothing: a stream that hangs at once
         silent.bind(("127.0.0.1", 0))
         silent.listen(4)
