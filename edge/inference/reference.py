@@ -1,7 +1,8 @@
 """The reference model shipped with eyevla-edge: a small Qwen2.5-VL EyeVLA trained on generated scenes.
 
-Its int8 bundle is package data (`edge/reference_bundle/`), so a device install without torch runs
-`eyevla-edge demo`, `infer`, `run` and `eval` on it; `--bundle reference` (the default where a command
+Its bundle (in the weight format the shipping rule picked: the manifest says which) is package data
+(`edge/reference_bundle/`), so a device install without torch runs `eyevla-edge demo`, `infer`, `run`
+and `eval` on it; `--bundle reference` (the default where a command
 takes a bundle) names it. Its checkpoint is `export/reference_checkpoint/` (for `eyevla-export build`
 and `verify`), its model card `docs/reference-model.md`.
 
