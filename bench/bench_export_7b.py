@@ -2,13 +2,16 @@
 
     .venv/bin/python bench/bench_export_7b.py --workdir DIR [--weights nbits4] [--keep]
                                               [--skip-standin] [--image IMAGE]
+                                              [--verify N] [--skip-formats]
 
 Phases, each a child process: `eyevla-export standin` (16.6 GB bf16, skipped when DIR/ckpt exists and
 --skip-standin), `eyevla-export build --weights W` (the streamed export), `eyevla-edge infer --json`,
 then `formats`: one decoder layer and the embedding table written in every weight format (x layers =
-the decoder size per format, measured rather than computed). For each it prints wall time, the peak of
-the whole process tree's RSS (sampled every 0.2 s from /proc) and the lowest free disk seen, so "disk
-needed beyond checkpoint + bundle" = free before - lowest free - bundle size.
+the decoder size per format, measured rather than computed); with `--verify N`, `eyevla-export verify
+--reference-dtype bf16 --n N` after `infer` (how a 32 GB workstation checks a 7B bundle). For each it
+prints wall time, the peak of the whole process tree's RSS (sampled every 0.2 s from /proc) and the
+lowest free disk seen, so "disk needed beyond checkpoint + bundle" = free before - lowest free - bundle
+size.
 Not a test: it needs ~22 GB of disk and ~15 minutes on 2 cores. Deletes everything unless --keep.
 """
 
@@ -50,7 +53,7 @@ def tree_rss(pid: int) -> int:
     return total
 
 
-def run_phase(name: str, cmd: list[str], disk: Path) -> dict:
+def run_phase(name: str, cmd: list[str], disk: Path, check: bool = True) -> dict:
     t0 = time.perf_counter()
     free0 = shutil.disk_usage(disk).free
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -66,9 +69,9 @@ def run_phase(name: str, cmd: list[str], disk: Path) -> dict:
     for line in proc.stdout.read().splitlines():
         lines.append(line)
         print(f"  {name}| {line}", flush=True)
-    if proc.returncode:
+    if proc.returncode and check:
         raise SystemExit(f"{name} failed (exit {proc.returncode})")
-    return {"phase": name, "wall_s": round(time.perf_counter() - t0, 1),
+    return {"phase": name, "exit": proc.returncode, "wall_s": round(time.perf_counter() - t0, 1),
             "peak_tree_rss_gib": round(peak / 2**30, 2),
             "free_before_gb": round(free0 / 1e9, 2), "lowest_free_gb": round(low / 1e9, 2), "lines": lines}
 
@@ -103,6 +106,9 @@ def main() -> None:
     ap.add_argument("--image", default=None, help="image for `infer` (default: a generated scene)")
     ap.add_argument("--skip-standin", action="store_true")
     ap.add_argument("--keep", action="store_true")
+    ap.add_argument("--verify", type=int, default=0, metavar="N",
+                    help="also run `verify --reference-dtype bf16` over N prompts")
+    ap.add_argument("--skip-formats", action="store_true", help="leave out the per-format size phase")
     args = ap.parse_args()
     work = args.workdir
     work.mkdir(parents=True, exist_ok=True)
@@ -122,13 +128,20 @@ def main() -> None:
     infer = [PY, "-m", "edge.cli", "infer", "--bundle", str(bundle), "--image", image,
              "--instruction", "Look at the red cup.", "--json"]
     results.append(run_phase("infer", infer, work))
-    results.append(run_phase("formats", [PY, "-c", FORMATS_CHILD, str(ckpt), str(work / "formats")], work))
+    report = {"weights": args.weights, "bundle_files_gb": sizes}
+    if args.verify:
+        # verify exits 1 on a failed threshold; its report is what we want either way, so keep going
+        verify = [PY, "-m", "export.cli", "verify", "--model", str(ckpt), "--bundle", str(bundle),
+                  "--reference-dtype", "bf16", "--n", str(args.verify), "--threads", "2"]
+        results.append(run_phase("verify", verify, work, check=False))
+    if not args.skip_formats:
+        formats = [PY, "-c", FORMATS_CHILD, str(ckpt), str(work / "formats")]
+        results.append(run_phase("formats", formats, work))
+        report["formats_gb"] = json.loads(results[-1]["lines"][-1])
     manifest = json.loads((bundle / "manifest.json").read_text())
-    report = {"weights": args.weights, "bundle_files_gb": sizes,
-              "stage_seconds": manifest["exporter"]["stage_seconds"],
-              "formats_gb": json.loads(results[-1]["lines"][-1]),
-              "bundle_gb": round(sum(sizes.values()), 3),
-              "phases": [{k: v for k, v in r.items() if k != "lines"} for r in results]}
+    report.update({"stage_seconds": manifest["exporter"]["stage_seconds"],
+                   "bundle_gb": round(sum(sizes.values()), 3),
+                   "phases": [{k: v for k, v in r.items() if k != "lines"} for r in results]})
     built = next(r for r in results if r["phase"] == "build")
     report["disk_beyond_bundle_gb"] = round(built["free_before_gb"] - built["lowest_free_gb"]
                                             - report["bundle_gb"], 2)

@@ -44,9 +44,9 @@ def where_missed(results: Sequence[EpisodeResult]) -> dict[str, Any]:
     rows = []
     lows = (0.0, *SIZE_EDGES)
     highs = (*SIZE_EDGES, None)
+    sides = [(target_side_share(r), r) for r in results]  # computed once, used by every row
     for low, high in zip(lows, highs, strict=True):
-        sub = [r for r in results
-               if low <= target_side_share(r) and (high is None or target_side_share(r) < high)]
+        sub = [r for side, r in sides if low <= side and (high is None or side < high)]
         n = len(sub)
         rows.append({"side_share_from": low, "side_share_to": high, "episodes": n,
                      "cr_first": _share(sum(r.completed_first for r in sub), n),
