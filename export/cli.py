@@ -306,6 +306,13 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
               help="Weight of the digit tokens (box coordinates) in the answer loss.")
 @click.option("--action-weight", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
               help="Weight of the action tokens (pan/tilt/zoom coins, start and end) in the answer loss.")
+@click.option("--zoom-weight", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Weight of the zoom tokens alone in the answer loss (the rest of the action keeps "
+                   "--action-weight)  [default: --action-weight's; a resumed run keeps its own]")
+@click.option("--size-weight", type=click.FloatRange(min=0), default=None,
+              help="Weight of a term on the answer box head (--aux dense): its log width and log height "
+                   "against the target's, the relative size that sets the zoom (0: off)  [default: 0; a "
+                   "resumed run keeps its own]")
 @click.option("--eval-count", type=click.IntRange(0), default=50, show_default=True,
               help="Held-out eval-split episodes per evaluation (0: none).")
 @click.option("--eval-minutes", type=float, default=5.0, show_default=True, help="Minutes between evals.")
@@ -330,7 +337,8 @@ def train_command(out: str, steps: int | None, minutes: float | None, samples: i
                   sitting_minutes: float | None, precision: str, data_workers: int, device: str, resume: bool,
                   seed: int, size: str, batch: int, lr: float, aux: str, aux_layer: int | None,
                   digit_weight: float,
-                  action_weight: float, eval_count: int, eval_minutes: float, checkpoint_minutes: float,
+                  action_weight: float, zoom_weight: float | None, size_weight: float | None,
+                  eval_count: int, eval_minutes: float, checkpoint_minutes: float,
                   threads: int, datasets: tuple[str, ...], dataset_share: float | None,
                   relook_share: float) -> None:
     """Train a small EyeVLA (Qwen2.5-VL architecture) from scratch on virtual-camera episodes, and on
@@ -342,7 +350,8 @@ def train_command(out: str, steps: int | None, minutes: float | None, samples: i
                       precision=precision, data_workers=data_workers, device=device, seed=seed, size=size,
                       batch=batch,
                       lr=lr, aux=aux, aux_layer=aux_layer, digit_weight=digit_weight,
-                      action_weight=action_weight, eval_count=eval_count,
+                      action_weight=action_weight, zoom_weight=zoom_weight, size_weight=size_weight,
+                      eval_count=eval_count,
                       eval_s=eval_minutes * 60, checkpoint_s=checkpoint_minutes * 60, threads=threads,
                       datasets=datasets, dataset_share=dataset_share, relook_share=relook_share)
     try:

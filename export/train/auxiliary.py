@@ -18,7 +18,11 @@ in the resume state, never in the checkpoint), so the exported model is plain Qw
   * *attention*: one head of layer k, at every answer position, puts its attention mass on the
     target's tokens (the retrieval itself, not a side head);
   * *answer box*: the hidden state leaving layer k, at those positions, gives the target's box, so the
-    retrieved box reaches the layers that write the digits.
+    retrieved box reaches the layers that write the digits;
+  * *answer size* (only with a size weight > 0, `--size-weight`): the same prediction's log width and
+    log height against the target's. The edge term above is absolute, so a small target's box can be
+    a third too large at a cost of a pixel an edge; the zoom is set by the box's relative size (and,
+    for a near-square target, by which side is the longer), so this term weighs that directly.
 - `dense+query`: `dense`, plus the *query* (the answer positions entering layer k name the target's
   label, read from the instruction), the vision tokens' box *offsets* from their own centre, a linear
   *grid* code, and the attention part weighted 2. Measured no better in its first 27 minutes
@@ -35,6 +39,8 @@ from typing import Any
 AUX_LOSSES = ("none", "pointer", "dense", "dense+query")
 ATTENTION_HEAD = 0  # the supervised head of layer k
 ATTENTION_WEIGHT = {"dense": 1.0, "dense+query": 2.0}
+SIZE_FLOOR = 1e-3  # answer_size: the smallest side (a share of the input) whose log is taken
+SIZE_BETA = 0.1  # answer_size: smooth-L1's quadratic zone, in log units (about 10% of a side)
 
 
 def _torch():
@@ -122,10 +128,23 @@ def _cross_entropy(logits, targets) -> Any:
     return F.cross_entropy(logits.float(), targets)
 
 
+def answer_size_loss(predicted, target, floor: float = SIZE_FLOOR) -> Any:
+    """Smooth-L1 of the log width and log height of `predicted` boxes against `target`'s ([M, 4]: x1, y1,
+    x2, y2 as shares of the input); a side is floored at `floor` (a share) before its log."""
+    torch = _torch()
+
+    def log_size(boxes):
+        return torch.log(torch.clamp(boxes[:, 2:] - boxes[:, :2], min=floor))
+
+    return torch.nn.functional.smooth_l1_loss(log_size(predicted.float()), log_size(target.float()),
+                                              beta=SIZE_BETA)
+
+
 def dense_losses(heads, seen: dict[str, Any], batch: dict[str, Any], image_mask,
-                 attention_weight: float = 1.0) -> dict[str, Any]:
+                 attention_weight: float = 1.0, size_weight: float = 0.0) -> dict[str, Any]:
     """The dense parts (see the module doc), each a scalar; `seen` is a `LayerTap`'s capture. The
-    dense+query parts are added where `heads` has their heads.
+    dense+query parts are added where `heads` has their heads; `answer_size` (weighted by
+    `size_weight`) only where `size_weight` > 0.
 
     A recorded look (`batch["token_labels"]` IGNORE throughout: only its target's box is known) feeds
     only the parts that need no more than that box: the grid rows and columns, the box (and offsets) on
@@ -169,6 +188,8 @@ def dense_losses(heads, seen: dict[str, Any], batch: dict[str, Any], image_mask,
         target_labels = batch["target_label"][:, None].expand(b, queries.shape[1])[queries]
         out["query"] = _cross_entropy(heads["query"](seen["in"][queries]), target_labels)
     target_box = batch["target_box"][:, None, :].expand(b, queries.shape[1], 4)[queries]
-    out["answer_box"] = 4 * F.smooth_l1_loss(heads["answer_box"](seen["out"][queries]).float(), target_box,
-                                             beta=0.05)
+    answer_box = heads["answer_box"](seen["out"][queries]).float()
+    out["answer_box"] = 4 * F.smooth_l1_loss(answer_box, target_box, beta=0.05)
+    if size_weight > 0:
+        out["answer_size"] = size_weight * answer_size_loss(answer_box, target_box)
     return out

@@ -7,6 +7,7 @@ answer tokens' cross-entropy, plus an auxiliary loss (`export.train.auxiliary`):
 supervises the LM's own retrieval of the target (image-token classes, grid positions and boxes, one
 attention head's mass on the target, the retrieved box), `pointer` a side head's pick of the target's
 centre token at `<|box_start|>` (REFERENCE-MODEL-NOTES.md: supervise the language model's choice).
+Off by default: `size_weight` (the retrieved box's log size) and `zoom_weight` (the zoom tokens' own weight).
 `--dataset DIR` (`export.train.recorded`) draws a share of each batch from recorded looks a person
 labelled (`eyevla-edge dataset`), whose dense terms that need every object are masked.
 
@@ -80,6 +81,8 @@ STAGES = {"full": DEFAULT_STAGES, "final": (Stage(0.0, DEFAULT_STAGES[-1].n_obje
                                                   DEFAULT_STAGES[-1].min_visible),)}
 # What a resumed run keeps from the run it continues, whatever it is given: the data it trains on.
 KEPT_ON_RESUME = ("image_size", "camera_spec", "stages", "size")
+# What it keeps unless this sitting gives it (a run from before these existed: off).
+KEPT_UNLESS_GIVEN = ("size_weight", "zoom_weight")
 STATE_FILE = "train-state.pt"
 LOG_FILE = "train-log.json"
 PLOT_FILE = "loss.png"
@@ -117,6 +120,11 @@ class TrainConfig:
     aux_layer: int | None = None  # dense: the supervised LM layer k (None: the middle one)
     digit_weight: float = 1.0  # the answer loss's weight on digit tokens (the box coordinates)
     action_weight: float = 1.0  # its weight on the action tokens (start, coins, end); set per sitting
+    # Weights a resumed run keeps unless given (None: its own; a new run: off). size_weight: the answer
+    # box's log-size term (auxiliary.answer_size_loss); zoom_weight: the answer loss's weight on the
+    # zoom tokens alone (None: action_weight's).
+    size_weight: float | None = None
+    zoom_weight: float | None = None
     eval_count: int = 50
     eval_s: float = 300.0
     checkpoint_s: float = 300.0
@@ -152,6 +160,13 @@ class TrainConfig:
             raise TrainError(f"stages {self.stages!r} is unknown; use one of {tuple(STAGES)}")
         if self.batch < 1 or self.lr <= 0:
             raise TrainError(f"batch ({self.batch}) must be >= 1 and lr ({self.lr}) > 0")
+        if self.size_weight is not None and self.size_weight < 0:
+            raise TrainError(f"--size-weight ({self.size_weight}) must be >= 0 (0: off)")
+        if self.size_weight and self.aux not in ATTENTION_WEIGHT:
+            raise TrainError(f"--size-weight is a term on the answer box head of --aux dense or dense+query, "
+                             f"not --aux {self.aux}")
+        if self.zoom_weight is not None and self.zoom_weight <= 0:
+            raise TrainError(f"--zoom-weight ({self.zoom_weight}) must be > 0")
         if self.dataset_share is not None and not self.datasets:
             raise TrainError("--dataset-share is the share of recorded looks in a batch: give --dataset DIR "
                              "too")
@@ -214,10 +229,10 @@ def collate(samples: list[Sample], pad_id: int, image_pad_id: int, device: str) 
 
 
 def losses(model, heads, batch: dict[str, Any], image_pad_id: int, aux: str,
-           tap: LayerTap | None = None, token_weights=None) -> dict[str, Any]:
+           tap: LayerTap | None = None, token_weights=None, size_weight: float = 0.0) -> dict[str, Any]:
     """{"text": answer-token cross-entropy, + the parts of the `aux` loss (export.train.auxiliary)}; `tap`
     (dense only) is the `LayerTap` hooked into `model`; `token_weights` [vocab] weighs the answer
-    tokens by their target (a weighted mean)."""
+    tokens by their target (a weighted mean); `size_weight` > 0 (dense only) adds `answer_size`."""
     import torch.nn.functional as F
 
     inputs = {k: batch[k] for k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw",
@@ -231,7 +246,7 @@ def losses(model, heads, batch: dict[str, Any], image_pad_id: int, aux: str,
     if aux == "pointer":
         out["pointer"] = pointer_loss(heads, hidden, batch, image_mask)
     elif aux in ATTENTION_WEIGHT:  # dense, dense+query
-        out.update(dense_losses(heads, tap.seen, batch, image_mask, ATTENTION_WEIGHT[aux]))
+        out.update(dense_losses(heads, tap.seen, batch, image_mask, ATTENTION_WEIGHT[aux], size_weight))
     return out
 
 
@@ -283,6 +298,9 @@ def _start(cfg: TrainConfig, out: Path, resume: bool):
             if name in state.get("config", {}):
                 value = state["config"][name]
                 setattr(cfg, name, tuple(value) if isinstance(value, list) else value)
+        for name in KEPT_UNLESS_GIVEN:  # the run's own, where this sitting gave none
+            if getattr(cfg, name) is None:
+                setattr(cfg, name, state.get("config", {}).get(name))
         return model, tokenizer, state
     if out.exists() and any(out.iterdir()):
         raise TrainError(f"{out} is not empty; pass --resume to continue that run, or choose a new --out")
@@ -306,6 +324,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     precision, precision_why = resolve_precision(cfg.precision, cfg.device)
     datasets = read_datasets(cfg.datasets, cfg.image_size) if not resume else []  # before --out is written
     model, tokenizer, state = _start(cfg, out, resume)
+    cfg.size_weight = cfg.size_weight or 0.0
     cfg.check()
     encoder = SampleEncoder(tokenizer, tuple(cfg.image_size))
     try:
@@ -450,7 +469,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
             samples = stream.batch(cfg.batch - mixed, progress) + (recorded.take(mixed) if mixed else [])
             batch = collate(samples, pad_id, image_pad, cfg.device)
             with autocast(precision, cfg.device):
-                parts = losses(model, head, batch, image_pad, cfg.aux, tap, weights)
+                parts = losses(model, head, batch, image_pad, cfg.aux, tap, weights, cfg.size_weight)
                 loss = parts["text"] + cfg.aux_weight * sum(v for k, v in parts.items() if k != "text")
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -521,14 +540,17 @@ def cpu_name() -> str:
 
 def answer_weights(encoder: SampleEncoder, vocab_size: int, cfg: TrainConfig) -> Any:
     """The answer loss's per-token-class weights: the box's digits `cfg.digit_weight`, the action tokens
-    `cfg.action_weight`, every other token 1 (None when all are 1)."""
+    `cfg.action_weight`, of them the zoom tokens `cfg.zoom_weight` where given, every other token 1
+    (None when all are 1)."""
     import torch
 
-    if cfg.digit_weight == 1.0 and cfg.action_weight == 1.0:
+    zoom = cfg.action_weight if cfg.zoom_weight is None else cfg.zoom_weight
+    if cfg.digit_weight == 1.0 and cfg.action_weight == 1.0 and zoom == 1.0:
         return None
     weights = torch.ones(vocab_size, device=cfg.device)
     weights[encoder.encode("0123456789")] = cfg.digit_weight
     weights[encoder.encode("".join(encoder.vocabulary.all_tokens))] = cfg.action_weight
+    weights[encoder.encode("".join(t.token for t in encoder.vocabulary.tokens if t.axis == "zoom"))] = zoom
     return weights
 
 
@@ -540,7 +562,8 @@ def sitting(cfg: TrainConfig, step: int, samples: int, elapsed_s: float) -> dict
             "cpu": cpu_name(), "threads": cfg.threads, "device": cfg.device, "torch": torch.__version__,
             "batch": cfg.batch, "lr": cfg.lr, "minutes": cfg.minutes, "stages": cfg.stages,
             "relook_share": cfg.relook_share, "digit_weight": cfg.digit_weight,
-            "action_weight": cfg.action_weight, "start_step": step, "start_samples": samples,
+            "action_weight": cfg.action_weight, "size_weight": cfg.size_weight,
+            "zoom_weight": cfg.zoom_weight, "start_step": step, "start_samples": samples,
             "start_elapsed_s": round(elapsed_s, 1)}
 
 
