@@ -8,16 +8,16 @@ socat: the port's link vanishes, the daemon's pty hangs up) leaves the board pow
 a board reset is the simulator restarted (a power cycle: the position and the G92 marker gone). The
 daemon is `python -m edge.cli run` in a subprocess on the reference bundle and a virtual camera.
 
-Scenarios (each prints one line with its figures): idle cable pull (503 within 2 s, healthy again with
-the homing proof kept), a board that stops answering (SIGSTOP, then SIGCONT), a power cycle (healthy
-and homed within the homing cycle + 10 s), start-up while
-another program's move runs (comes up once it ends), /healthz 503 "homing" during start-up homing, and a
-start-up while a killed process's back-off jog runs with $20 left off (waits, restores, comes up). The
-soak then injects N random faults (cable pull/replug, board reset, SIGKILL and SIGTERM mid-move) between
-looks and moves, sampling /v1/status at 10 Hz for a pose outside the soft limits or motion while
-unhomed, and prints the counts. Needs socat and a built peer (the peer's build.sh; default path
-/tmp/grblpeer/grbl/grbl/sim/grbl_sim.exe); says so and exits 2 without them. Figures are for the
-machine it runs on: name its CPU with them.
+Scenarios (each prints one line with its figures): idle cable pull (503 within 2 s, healthy again with the
+homing proof kept), a board that stops answering (SIGSTOP, then SIGCONT), a power cycle (healthy and homed
+within the homing cycle + 10 s), start-up while another program's move runs (comes up once it ends),
+/healthz 503 "homing" during start-up homing, a start-up while a killed process's back-off jog runs with $20
+left off (waits, restores, comes up), and with --switch-faults the far-switch loop. The soak then injects N
+random faults (cable pull/replug, board reset, SIGKILL and SIGTERM mid-move) between looks and moves,
+sampling /v1/status at 10 Hz for a pose outside the soft limits or motion while unhomed, and prints the
+counts. Needs socat and a built peer (the peer's build.sh; default path
+/tmp/grblpeer/grbl/grbl/sim/grbl_sim.exe); says so and exits 2 without them. Figures are for the machine it
+runs on: name its CPU with them.
 """
 
 from __future__ import annotations
@@ -416,10 +416,9 @@ def _cli_sampling(peer: Peer, d: Daemon, args: list[str], kill_after_s: float | 
 
 
 def scenario_switch_loop(peer: Peer, d: Daemon, rng: random.Random, rounds: int = 3) -> dict:
-    """The last round's loop, on hard limits: `move --home` into the far switch (ALARM:1), a `home`
-    SIGKILLed while it backs off the switch, a new `home`; `rounds` times, then the daemon again. No
-    creep: every trip stops at the switch and no `$H` on the pressed switch (ALARM:8, a pull-off further
-    into it) drives the axis lower; the hard limits ($21=1) are on again after each round."""
+    """On hard limits, `rounds` times: `move --home` into the far switch (ALARM:1), a `home` SIGKILLed as it
+    backs off or homes, a new `home` (`waited_for_cycle`: for the killed one's `$H`; `alarm_6`: a reset cut
+    it short); then the daemon. No creep (no `$H` on the far switch drives the axis lower); $21=1 after."""
     d.signal(signal.SIGTERM)
     rows = []
     for _ in range(rounds):
@@ -429,14 +428,14 @@ def scenario_switch_loop(peer: Peer, d: Daemon, rng: random.Random, rounds: int 
         _, _, low_killed = _cli_sampling(peer, d, ["home"], kill_after_s=kill_after)
         t0 = time.monotonic()
         rc_home, out_home, low_home = _cli_sampling(peer, d, ["home"])
+        (d.work / f"home-round{len(rows) + 1}.txt").write_text(out_home)  # what the new `home` said
         settings = raw_lines(peer.port, ["$$"])
         rows.append({"trip_alarm_1": rc != 0 and "ALARM:1" in out, "stopped_at_x": x_trip, "pins": pins,
-                     "killed_after_s": round(kill_after, 1), "new_home_rc": rc_home,
+                     "killed_after_s": round(kill_after, 1), "new_home_rc": rc_home, "waited_for_cycle":
+                     "homing cycle a stopped process" in out_home, "alarm_6": "ALARM:6 (" in out_home,
                      "new_home_s": round(time.monotonic() - t0, 1), "alarm_8": "ALARM:8" in out + out_home,
                      "lowest_x": min(low_trip, low_killed, low_home), "x_after": peer.mechanics()[0],
-                     "$21=1": "$21=1" in settings})
-        if rc_home != 0:
-            rows[-1]["home_output"] = out_home[-300:]
+                     "$21=1": "$21=1" in settings, **({"home_output": out_home[-300:]} if rc_home else {})})
     d.start()
     d.wait_health(200, 300)
     lows = [r["lowest_x"] for r in rows]

@@ -13,8 +13,11 @@ Layers, one job each (Klipper's host style), one module each:
   alarm recovery Grbl needs (wait for "[MSG:Reset to continue]", reset, re-read the position,
   un-home);
 - `probe` (`SwitchProbe`): calibration's drive into a limit switch;
-- `switches` (`SwitchRelease`): homing again when an axis rests on a limit switch (ALARM:8): the
-  one narrow use of `$X`, with `$20`/`$21` off for a short jog back and restored in a `finally`;
+- `switches` (`SwitchRelease`): homing again when an axis rests on a limit switch (ALARM:8, or left
+  on its homing switch by a cycle cut short): the one narrow use of `$X`, with `$20`/`$21` off for a
+  short jog back and restored in a `finally`;
+- `busy_wait` (`BusyWait`): waiting at connect for a board still moving, or silent inside a killed
+  process's `$H` (bounded by that cycle's worst case, kept in `motion_journal`);
 - `timing` (`GrblTiming`): move and homing estimates from `$110`-`$132`, `$24`-`$27`;
 - `mount` (`GrblMount`): the `Mount` interface: connect, `$$`, soft limits vs travel, homing,
   moves, status, stop.

@@ -44,6 +44,7 @@ from firmware_bridge.grbl.link import GrblLink, keep_dtr_on_close
 from firmware_bridge.grbl.link_check import GrblLinkCheck
 from firmware_bridge.grbl.probe import SwitchProbe
 from firmware_bridge.grbl.protocol import (
+    HOMING_ALARMS,
     RT_CYCLE_START,
     RT_FEED_HOLD,
     RT_RESET,
@@ -188,7 +189,7 @@ class GrblMount(GrblLinkCheck, BusyWait, SwitchProbe, SwitchRelease, HomingProof
         # A board that resets on open prints its banner; one already running answers `?`.
         deadline = time.monotonic() + timeout_s
         next_probe = 0.0
-        reset_sent, reset_at = False, 0.0
+        reset_sent, reset_at, homing_checked = False, 0.0, False
         self._expect_reset = True  # a banner now is the board booting, not a surprise
         with self._io:
             while not (self._banner_seen or self._status is not None):
@@ -204,8 +205,14 @@ class GrblMount(GrblLinkCheck, BusyWait, SwitchProbe, SwitchRelease, HomingProof
                             f"check the baud rate, or try --bridge modbus",
                             port=self.port,
                         )
+                    if not homing_checked:  # a killed process's `$H` may run: wait for it, bounded
+                        homing_checked = True
+                        extra = self._homing_wait_s()
+                        if extra > 0:
+                            deadline = now + extra + timeout_s
+                            continue
                     # maybe an alarm lock that answers nothing, or a homing cycle (Grbl answers no `?`
-                    # inside `$H`): one soft reset, then a last wait
+                    # inside `$H`) nobody recorded, or one past its bound: one soft reset, a last wait
                     self._expect_reset = reset_sent = True
                     reset_at = time.monotonic()
                     self._write(RT_RESET)
@@ -214,11 +221,12 @@ class GrblMount(GrblLinkCheck, BusyWait, SwitchProbe, SwitchRelease, HomingProof
                     self._write(RT_STATUS)
                     next_probe = now + 0.25
                 self._pump_one(min(deadline, next_probe))
+            waited_for_cycle = self._end_of_foreign_cycle()  # the `ok` (or alarm) of a `$H` waited for
             if self._banner_seen:
                 self._settle(0.05)  # the lock message follows the banner
             # the banner of a board that booted as the port opened, not the one our own reset of a
-            # stray hold (below) brings
-            booted_on_open = self._banner_seen
+            # stray hold (below) or a failed homing cycle brings
+            booted_on_open = self._banner_seen and not waited_for_cycle
             if self._status is not None and self._status.state in ("Run", "Jog"):
                 self._wait_while_moving("on connect")  # `$$` and `$I` need Idle (error:8)
             if self._status is not None and self._status.state in ("Hold", "Door"):
@@ -227,7 +235,9 @@ class GrblMount(GrblLinkCheck, BusyWait, SwitchProbe, SwitchRelease, HomingProof
             self.settings = self.read_settings()
             self._configure(self.settings)
             self._restore_pending_settings()  # $20/$21 a process that died while backing off left off
-            self._read_status()
+            report = self._read_status()
+            if self._alarm_code in HOMING_ALARMS:  # a cycle cut short (by our reset, or failed unseen)
+                self._note_aborted_cycle(report)
             self._expect_reset = False
             # an in-process sim:// simulator always greets its first client: no restart to warn about
             booted = booted_on_open and not reset_sent and self._owned_simulator is None

@@ -311,6 +311,8 @@ class GrblSession:
         report = self._read_status()
         if code == 1:
             self._note_switch_trip(report.pins)  # which end a switch that stays pressed is at
+        elif code in HOMING_ALARMS:
+            self._note_aborted_cycle(report)  # an axis the cycle left on its homing switch
         self._unhome()
         self._target = None
         return report

@@ -12,7 +12,16 @@ Before any `$H` the limit pins are read: a `$H` with the far switch pressed pull
 into it, so it is never sent while a pin is pressed at an end this bridge cannot name. The end comes from
 the motion that tripped the switch, kept in the motion journal (`motion_journal`) so that another
 process (a second command, a restarted daemon) knows it too; after `MAX_REFUSALS` failed attempts in a
-row with a switch pressed, homing refuses at once, sending nothing, until the axis is freed.
+row with a switch pressed, homing refuses at once, sending nothing, until the axis is freed, and says
+what the last attempt tried and how to free the axis by hand.
+
+Every `$H` is journalled before it goes out, with the pins pressed then (`MotionJournal.note_homing`).
+A cycle moves its axes only towards their homing switches and a pull-off back, so after a cycle that
+ended in ALARM:6 (a reset inside it: a process killed, a deadline run out), ALARM:8 or ALARM:9 an axis
+of the cycle pressed now and not at its start rests on its *homing* switch, even when another process
+sent the `$H`. It may rest deeper on it than a finished cycle's slow locate leaves it (a reset stops
+the seek wherever it is), so it is backed off too, towards its travel (away from the homing end that
+$23 names), before the next `$H`.
 """
 
 from __future__ import annotations
@@ -22,10 +31,11 @@ import logging
 import time
 from collections.abc import Iterator
 
-from firmware_bridge.errors import HomingError, MountError
+from firmware_bridge.errors import FirmwareError, HomingError, MountError
 from firmware_bridge.grbl.motion_journal import MAX_REFUSALS, MotionJournal
 from firmware_bridge.grbl.protocol import format_number, format_setting
 from firmware_bridge.grbl.state_file import default_state_dir
+from firmware_bridge.grbl.timing import homing_cycle_estimate
 from firmware_bridge.mount import AXES
 
 log = logging.getLogger(__name__)
@@ -73,17 +83,30 @@ class SwitchRelease:
         if here is not None:
             self._journal.note_switch_ends({a: (e, here[AXES.index(a)]) for a, e in ends.items()})
 
-    def _note_failed_cycle(self, axes: list[str]) -> None:
-        """A homing cycle that failed (ALARM:6/9, …) moved its axes only towards their homing switches
-        (and off them): a pin pressed now is an axis resting on its homing switch."""
-        with contextlib.suppress(MountError):
-            report = self._read_status()
-            here = report.machine_position(self._wco)
-            ends = {a: self._homing_end(a) for a in axes if self.axes[a].letter in report.pins}
-            if ends:
-                self._switch_end = {**getattr(self, "_switch_end", {}), **ends}
-                if here is not None:
-                    self._journal.note_switch_ends({a: (e, here[AXES.index(a)]) for a, e in ends.items()})
+    def _note_aborted_cycle(self, report) -> None:
+        """After a homing alarm (6, 8, 9; `report`: the status after its reset): the journalled `$H`
+        (this process's or a killed one's) moved its axes only towards their homing switches and a
+        pull-off back, so an axis of it pressed now that was not pressed when it was sent rests on its
+        homing switch. An end this process already knows for an axis (a trip it saw) is kept. Before
+        `$$` is read (a recovery inside the connect) it does nothing: the connect calls it again."""
+        if not self.axes:
+            return
+        cycle = self._journal.homing_started()
+        self._journal.homing_over()
+        if cycle is None:
+            return
+        known = getattr(self, "_switch_end", {})
+        ends = {a: self._homing_end(a) for a in cycle["axes"] if a in AXES and a not in known
+                and self.axes[a].letter in report.pins and self.axes[a].letter not in cycle["pins"]}
+        if not ends:
+            return
+        log.warning("%s: the homing cycle ended in ALARM:%s with %s resting on its homing switch (Pn:%s; not "
+                    "pressed when the cycle began): it is backed off towards its travel before homing again",
+                    self.port, self._alarm_code, ", ".join(ends), report.pins)  # fmt: skip
+        self._switch_end = {**known, **ends}
+        here = report.machine_position(self._wco)
+        if here is not None:
+            self._journal.note_switch_ends({a: (e, here[AXES.index(a)]) for a, e in self._switch_end.items()})
 
     # ---- homing ------------------------------------------------------------------------------------
     def _home_line(self, line: str, axes: list[str], timeout: float) -> None:
@@ -94,12 +117,13 @@ class SwitchRelease:
         pressed = [a for a in axes if self.axes[a].letter in report.pins]
         if pressed:
             self._free_switches(pressed, report, None)
+            report = self._read_status()
+        self._note_homing(axes, report.pins)
         try:
             self._command(line, timeout=timeout)
         except HomingError as exc:
             if exc.code != 8:
-                self._note_failed_cycle(axes)
-                raise
+                raise  # the recovery has noted an axis the cycle left on its switch
             report = self._read_status()
             pressed = [a for a in axes if self.axes[a].letter in report.pins]
             if not pressed:
@@ -111,52 +135,100 @@ class SwitchRelease:
                 ) from exc
             self._free_switches(pressed, report, exc)
             log.info("%s: homing again after backing off the limit switch", self.port)
+            self._note_homing(axes, self._read_status().pins)
             self._command(line, timeout=timeout)
+        except FirmwareError as exc:
+            if exc.code is not None:  # refused (error:N): no cycle ran
+                self._journal.homing_over()
+            raise
         self._homed_once = True
         self._switch_end = {}
         self._journal.homed()
 
+    def _note_homing(self, axes: list[str], pins: str) -> None:
+        """Journal the `$H` about to go out (see `MotionJournal.note_homing`), with its worst case."""
+        try:
+            estimate = homing_cycle_estimate(self.settings, axes)
+        except KeyError:  # settings not read: no bound to give a process that finds the board silent
+            return
+        self._journal.note_homing(axes, pins, estimate.deadline_s, estimate.basis)
+
     def _free_switches(self, pressed: list[str], report, failure: HomingError | None) -> None:
-        """Back the axes resting on their far switch off it ($X, limits off, a short jog, limits
-        restored); an axis on its homing switch needs nothing (the cycle's pull-off leaves it)."""
+        """Back the axes resting on a limit switch off it ($X, limits off, a short jog, limits
+        restored): off the far switch towards the homing end, off the homing switch (a cycle cut
+        short) towards the travel. After an ALARM:8 of our own cycle (`failure`), an axis on its homing
+        switch is not jogged: the pull-off ($27) is too short, and the message says so."""
         where = f"{failure}; " if failure is not None else f"homing on {self.port}: "
         pins = report.pins or "-"
         refused = self._journal.refusals()
         if refused >= MAX_REFUSALS:
+            last = self._journal.refusal_reason()
             raise HomingError(
-                f"{where}{', '.join(pressed)} is on a limit switch (Pn:{pins}) and the last {refused} "
-                f"attempts could not free it; nothing was sent this time, so no retry pushes it further: "
-                f"free it by hand, then home again",
+                f"{where}{', '.join(pressed)} is on a limit switch (Pn:{pins}) and the last {refused} homing "
+                f"attempts could not free it{f' (the last: {last})' if last else ''}; nothing was sent this "
+                f"time, so no retry pushes it further: {self._by_hand(pressed, report)}",
                 code=8,
                 port=self.port,
             ) from failure
         try:
             ends = {axis: self._switch_end_of(axis, report, where) for axis in pressed}
         except HomingError:
-            self._journal.note_refusal()
+            self._journal.note_refusal(f"could not tell which end {', '.join(pressed)} rests at (no motion "
+                                       f"this bridge saw led there), so nothing was sent")
             raise
-        plan = {axis: -end for axis, end in ends.items() if end != self._homing_end(axis)}
-        if not plan:
-            if failure is None:
-                return
+        homing_end = [a for a, end in ends.items() if end == self._homing_end(a)]
+        if failure is not None and homing_end:
             raise HomingError(
-                f"{where}{', '.join(pressed)} rests on its homing switch and the pull-off "
+                f"{where}{', '.join(homing_end)} rests on its homing switch and the pull-off "
                 f"($27={self.settings.get(27, 0):g}) does not clear it: raise $27",
                 code=8,
                 port=self.port,
             ) from failure
-        log.warning("%s: %s on its far limit switch (Pn:%s): unlocking ($X) to back off it before homing",
-                    self.port, ", ".join(plan), pins)  # fmt: skip
+        plan = {axis: -end for axis, end in ends.items()}  # away from the switch it rests on
+        where_each = ", ".join(f"{a} at its {self._end_name(a, -d)} end" for a, d in plan.items())
+        log.warning("%s: %s on a limit switch (Pn:%s): unlocking ($X) to back off it before homing",
+                    self.port, where_each, pins)  # fmt: skip
         if report.state == "Alarm" or failure is not None:
             self._command("$X")
+        tried = ", ".join(f"jogging {a} {d * self._jog_distance():+g} off its {self._end_name(a, -d)} switch "
+                          f"with $20/$21 off" for a, d in plan.items())
         try:
             with self._limits_off():
                 for axis, direction in plan.items():
                     self._jog_off(axis, direction)
-        except BaseException:
+                    getattr(self, "_switch_end", {}).pop(axis, None)  # it rests on no switch now
+        except BaseException as exc:
             self._homed = dict.fromkeys(AXES, False)  # unlocked, unreferenced: never taken for homed
-            self._journal.note_refusal()
+            self._journal.note_refusal(f"{tried}: {exc}")
             raise
+
+    def _by_hand(self, pressed: list[str], report) -> str:
+        """What a person does about axes the bridge could not free: which way each goes, by hand or
+        from a serial terminal, then home."""
+        known = getattr(self, "_switch_end", {})
+        machine = report.machine_position(self._wco)
+        steps = []
+        for axis in pressed:
+            end = known.get(axis)
+            if end is None and machine is not None:
+                here = machine[AXES.index(axis)]
+                end = self._journal.switch_end(axis, here) or self._journal.last_direction(axis, here)
+            if end is None:
+                steps.append(f"move {axis} off the switch it rests on")
+                continue
+            letter, jog = self.axes[axis].letter, -end * self._jog_distance()
+            steps.append(f"move {axis} towards {'+' if jog > 0 else '-'}{letter}, away from its "
+                         f"{self._end_name(axis, end)} switch (from a serial terminal: $X, $21=0, "
+                         f"$J=G91 {letter}{jog:g} F{float(self.settings.get(24, 100.0)):g}, $21=1)")
+        return (f"{'; '.join(steps)}; or power the board off and turn the axis by hand; check that the "
+                f"switch is not stuck or miswired; then home again (eyevla-edge home, or POST /v1/home)")
+
+    def _jog_distance(self) -> float:
+        """How far a back-off jog goes: 3x the pull-off $27, at least 2 (mm: deg or zoom units)."""
+        return max(3 * float(self.settings.get(27, 1.0)), 2.0)
+
+    def _end_name(self, axis: str, end: int) -> str:
+        return "homing" if end == self._homing_end(axis) else "far"
 
     def _homing_end(self, axis: str) -> int:
         """+1 when `axis` homes to machine 0 (Grbl's default), -1 when $23 inverts it."""
@@ -240,7 +312,7 @@ class SwitchRelease:
         """Jog `axis` a short way in `direction` at the homing feed; the limit pin must clear."""
         i = AXES.index(axis)
         amap = self.axes[axis]
-        distance = max(3 * float(self.settings.get(27, 1.0)), 2.0)
+        distance = self._jog_distance()
         feed = float(self.settings.get(24, 100.0)) or 100.0
         here = self._read_status().machine_position(self._wco)
         if here is None:
@@ -263,6 +335,12 @@ class SwitchRelease:
                 )
             time.sleep(self.poll_s)
         if amap.letter in report.pins:
+            # still on the same switch (the pin says so), at a new count: keep its end for the next try
+            here = report.machine_position(self._wco)
+            ends = {**getattr(self, "_switch_end", {}), axis: -direction}
+            self._switch_end = ends
+            if here is not None:
+                self._journal.note_switch_ends({a: (e, here[AXES.index(a)]) for a, e in ends.items()})
             raise HomingError(
                 f"{axis} is still on its limit switch after backing off {distance:g} on {self.port}: "
                 f"free it by hand (or check the switch), then home again",

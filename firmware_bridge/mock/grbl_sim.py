@@ -25,7 +25,9 @@ is engaged and hard limits are on; ALARM:1 (hard limit) and ALARM:2 (soft limit)
 `[MSG:Reset to continue]` a moment later, ignore resets sent before that message and answer no
 status until reset; a reset during motion raises ALARM:3 and the banner follows a moment later (6
 while homing); a line that raised ALARM:2 gets its `ok` only at the reset; a status request while
-homing is answered `<Home|...>` when the cycle ends, before the `ok`. Both switches of an axis share
+homing is answered `<Home|...>` only when the cycle ends, before the `ok` (Grbl 1.1h's homing loop runs
+no real-time handling: a board inside `$H` is silent), and a reset inside it stops every axis where it
+is, one that had found its switch resting on it (Pn shows it). Both switches of an axis share
 one pin: hard limits fire when it closes or opens, and homing from either switch fails (ALARM:8).
 A feed hold on an idle machine holds (`Hold:0`); no line is read in a hold until `~` or a reset.
 """
@@ -148,6 +150,7 @@ class GrblSimulator(GcodeMixin, MotionMixin):
                 )
             self._min_switch[_index(name)] = -float(value)
         self.limit_trips = 0  # hard-limit alarms raised by a switch during motion (tests)
+        self.homing_aborts = 0  # resets inside `$H` (ALARM:6), which may leave an axis on its switch
         self._origin = default_origins(travel, s[27])
         self._backlash = [0.0, 0.0, 0.0]
         for name, value in (backlash or {}).items():
@@ -492,6 +495,7 @@ class GrblSimulator(GcodeMixin, MotionMixin):
         if self._homing is not None:
             self._homing = None
             aborted = 6
+            self.homing_aborts += 1
         elif self.state in ("Run", "Jog") or (self.state == "Hold" and self.substate == 1):
             aborted = 3
         if aborted is not None:

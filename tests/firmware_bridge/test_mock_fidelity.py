@@ -122,6 +122,22 @@ def test_status_asked_during_homing_answers_home_before_the_ok():
         t.port.close()
 
 
+def test_a_reset_inside_homing_leaves_the_axis_that_found_its_switch_resting_on_it():
+    # the peer (issue 32's switchloop): silent through `$H`, then ALARM:6 with Y at 90.004, pins -Y-
+    start = {"pan": -40.0, "tilt": -10.0, "zoom": -990.0}
+    with GrblSimulator(fast=True, seek_mm_min=1200.0, start=start) as s:
+        t = Terminal(s.path)
+        t.send(b"$H\n")
+        assert s.wait_until(lambda s: s._homing is not None and s._switch(1) and not s._switch(0), 10)
+        t.send(b"?")
+        assert not [line for line in t.quiet_for(0.3) if line.startswith("<")]  # no report inside `$H`
+        t.send(b"\x18")
+        lines = t.read_until(lambda ls: MSG_UNLOCK in ls, timeout=5)
+        assert lines[:2] == ["ALARM:6", "ok"] and MSG_CHECK_LIMITS in lines  # $21=1, a pin pressed
+        report = t.ask(b"?", until="<")[0]
+        assert report.startswith("<Alarm|") and "Pn:Y" in report and s.homing_aborts == 1
+        t.port.close()
+
 # ---- 4. alarm timing ------------------------------------------------------------------------
 def test_reset_to_continue_comes_later_and_a_reset_before_it_is_ignored():
     delay = RESET_TO_CONTINUE_DELAY_S[1]
