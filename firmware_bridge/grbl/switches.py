@@ -95,6 +95,9 @@ class SwitchRelease:
         self._journal.homing_over()
         if cycle is None:
             return
+        age_s, bound_s = time.time() - float(cycle.get("started", 0)), float(cycle.get("bound_s", 0))
+        if age_s > 2 * bound_s + 60:
+            return  # too old to be the cycle that just ended: its pins say nothing of a later `$H`
         known = getattr(self, "_switch_end", {})
         ends = {a: self._homing_end(a) for a in cycle["axes"] if a in AXES and a not in known
                 and self.axes[a].letter in report.pins and self.axes[a].letter not in cycle["pins"]}

@@ -55,12 +55,13 @@ def _journal() -> Path:
     return Path(os.environ["STATE_DIRECTORY"]) / JOURNAL_NAME
 
 
-def _age_homing_record(seconds: float) -> None:
-    """As if the killed process's `$H` had been sent `seconds` earlier (its bound is then over)."""
+def _end_homing_bound(bounds: float = 1.0) -> None:
+    """As if the killed process's `$H` had been sent `bounds` times its bound ago (a cycle slower than
+    its worst case): the next connect takes the silent board for a locked one and resets it."""
     data = json.loads(_journal().read_text()) if _journal().exists() else {}
     for entry in data.values():
         if entry.get("homing"):
-            entry["homing"]["started"] -= seconds
+            entry["homing"]["started"] -= bounds * entry["homing"]["bound_s"] + 0.5
     _journal().write_text(json.dumps(data))
 
 
@@ -104,7 +105,7 @@ def _full_search_s(s) -> float:
 def test_after_the_bound_the_reset_cycle_leaves_tilt_on_its_homing_switch_and_home_backs_it_off():
     with _slow_homing_sim() as sim:
         _kill_inside_homing(sim)
-        _age_homing_record(3600.0)  # its bound is long over: the board is taken for locked, and reset
+        _end_homing_bound()
         with GrblMount.open(sim.path, simulator=sim, **FAST) as second:
             assert sim.homing_aborts == 1 and sim._switch(TILT) == 1  # ALARM:6, tilt on its + switch
             tilt_before = sim.machine_position()[TILT]
@@ -122,7 +123,7 @@ def test_after_the_bound_the_reset_cycle_leaves_tilt_on_its_homing_switch_and_ho
 def test_an_axis_that_cannot_be_freed_is_refused_saying_what_was_tried_and_what_to_do():
     with _slow_homing_sim() as sim:
         _kill_inside_homing(sim)
-        _age_homing_record(3600.0)
+        _end_homing_bound()
         messages = []
         for attempt in range(MAX_REFUSALS + 1):
             with GrblMount.open(sim.path, simulator=sim, **FAST) as mount:
@@ -141,3 +142,17 @@ def test_an_axis_that_cannot_be_freed_is_refused_saying_what_was_tried_and_what_
         assert "move tilt towards -Y, away from its homing switch" in last and "$J=G91 Y-3" in last
         assert "then home again" in last
         assert (sim.settings[20], sim.settings[21]) == (1.0, 1.0)
+
+
+def test_a_homing_record_too_old_to_be_that_cycle_names_no_end():
+    # a record left long ago (a killed `$H`, then a power cycle) says nothing of the cycle a reset cut
+    # short now: the pressed tilt's end is unknown, and home refuses with nothing sent
+    with _slow_homing_sim() as sim:
+        _kill_inside_homing(sim)
+        _end_homing_bound(bounds=10.0)
+        with GrblMount.open(sim.path, simulator=sim, **FAST) as second:
+            assert sim.homing_aborts == 1 and sim._switch(TILT)
+            start = len(sim.lines_received)
+            with pytest.raises(HomingError, match="cannot tell which end"):
+                second.home(timeout=30)
+        assert not [x for x in sim.lines_received[start:] if x.startswith(("$H", "$X", "$J", "$2"))]
