@@ -2,10 +2,11 @@
 
     .venv/bin/python bench/bench_export_7b.py --workdir DIR [--weights nbits4] [--keep]
                                               [--skip-standin] [--image IMAGE]
-                                              [--verify N] [--skip-formats]
+                                              [--verify N] [--skip-formats] [--skip-build]
 
 Phases, each a child process: `eyevla-export standin` (16.6 GB bf16, skipped when DIR/ckpt exists and
---skip-standin), `eyevla-export build --weights W` (the streamed export), `eyevla-edge infer --json`,
+--skip-standin), `eyevla-export build --weights W` (the streamed export; skipped when DIR/bundle-W
+exists and --skip-build), `eyevla-edge infer --json`,
 then `formats`: one decoder layer and the embedding table written in every weight format (x layers =
 the decoder size per format, measured rather than computed); with `--verify N`, `eyevla-export verify
 --reference-dtype bf16 --n N` after `infer` (how a 32 GB workstation checks a 7B bundle). For each it
@@ -71,9 +72,11 @@ def run_phase(name: str, cmd: list[str], disk: Path, check: bool = True) -> dict
         print(f"  {name}| {line}", flush=True)
     if proc.returncode and check:
         raise SystemExit(f"{name} failed (exit {proc.returncode})")
-    return {"phase": name, "exit": proc.returncode, "wall_s": round(time.perf_counter() - t0, 1),
-            "peak_tree_rss_gib": round(peak / 2**30, 2),
-            "free_before_gb": round(free0 / 1e9, 2), "lowest_free_gb": round(low / 1e9, 2), "lines": lines}
+    result = {"phase": name, "exit": proc.returncode, "wall_s": round(time.perf_counter() - t0, 1),
+              "peak_tree_rss_gib": round(peak / 2**30, 2),
+              "free_before_gb": round(free0 / 1e9, 2), "lowest_free_gb": round(low / 1e9, 2)}
+    print(f"phase done: {json.dumps(result)}", flush=True)  # kept even if a later phase is stopped
+    return {**result, "lines": lines}
 
 
 FORMATS_CHILD = """
@@ -109,6 +112,7 @@ def main() -> None:
     ap.add_argument("--verify", type=int, default=0, metavar="N",
                     help="also run `verify --reference-dtype bf16` over N prompts")
     ap.add_argument("--skip-formats", action="store_true", help="leave out the per-format size phase")
+    ap.add_argument("--skip-build", action="store_true", help="reuse DIR/bundle-W where it exists")
     args = ap.parse_args()
     work = args.workdir
     work.mkdir(parents=True, exist_ok=True)
@@ -118,7 +122,8 @@ def main() -> None:
         results.append(run_phase("standin", [PY, "-m", "export.cli", "standin", "--out", str(ckpt)], work))
     build = [PY, "-m", "export.cli", "build", "--model", str(ckpt), "--out", str(bundle),
              "--weights", args.weights, "--force", "--threads", "2"]
-    results.append(run_phase("build", build, work))
+    if not (args.skip_build and (bundle / "manifest.json").is_file()):
+        results.append(run_phase("build", build, work))
     sizes = {p.name: round(p.stat().st_size / 1e9, 3) for p in sorted(bundle.iterdir())}
     image = args.image
     if image is None:
@@ -142,9 +147,10 @@ def main() -> None:
     report.update({"stage_seconds": manifest["exporter"]["stage_seconds"],
                    "bundle_gb": round(sum(sizes.values()), 3),
                    "phases": [{k: v for k, v in r.items() if k != "lines"} for r in results]})
-    built = next(r for r in results if r["phase"] == "build")
-    report["disk_beyond_bundle_gb"] = round(built["free_before_gb"] - built["lowest_free_gb"]
-                                            - report["bundle_gb"], 2)
+    built = next((r for r in results if r["phase"] == "build"), None)
+    if built:
+        report["disk_beyond_bundle_gb"] = round(built["free_before_gb"] - built["lowest_free_gb"]
+                                                - report["bundle_gb"], 2)
     print(json.dumps(report, indent=2))
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)
