@@ -6,6 +6,7 @@ and home, or say what it tried and what to do."""
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import signal
@@ -66,6 +67,7 @@ def _end_homing_bound(bounds: float = 1.0) -> None:
 
 
 def test_a_new_process_waits_for_the_killed_processs_homing_cycle_instead_of_resetting_it(caplog):
+    caplog.set_level(logging.WARNING, logger="firmware_bridge")  # whatever an earlier setup_logging set
     with _slow_homing_sim() as sim:
         _kill_inside_homing(sim)
         start = len(sim.lines_received)
