@@ -27,9 +27,10 @@ import math
 import statistics
 
 from edge.actions import Action
+from edge.eval.misses import SIZE_EDGES as MISSES_EDGES
 from edge.geometry import CameraModel, bbox_to_action, completion, predict_bbox
 
-SIZE_EDGES = (0.0, 0.05, 0.075, 0.10, 0.15, math.inf)  # target side / frame width, as edge/eval/misses.py
+SIZE_EDGES = (0.0, *MISSES_EDGES, math.inf)  # target side / frame width: eval --report's rows
 
 
 def _row(e: dict) -> dict | None:
