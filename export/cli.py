@@ -293,7 +293,8 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
 @click.option("--size", type=click.Choice(["tiny", "reference"]), default="reference", show_default=True,
               help="tiny: the test checkpoint's shape; reference: ~3M parameters (vision 4x128, LM 4x192).")
 @click.option("--batch", type=click.IntRange(1), default=16, show_default=True)
-@click.option("--lr", type=float, default=1e-3, show_default=True, help="AdamW peak learning rate.")
+@click.option("--lr", type=float, default=None,
+              help="AdamW peak learning rate  [default: 0.001; a resumed run keeps its own]")
 @click.option("--aux", type=click.Choice(["dense", "dense+query", "pointer", "none"]), default="dense",
               show_default=True,
               help="dense: supervise the LM's retrieval of the target (token classes, positions and "
@@ -301,11 +302,14 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
                    "query's label, box offsets, a linear grid code; pointer: a side head at "
                    "<|box_start|> picks the target's centre token; none: the answer loss alone.")
 @click.option("--aux-layer", type=int, default=None,
-              help="dense: the LM layer whose retrieval is supervised  [default: the middle one]")
-@click.option("--digit-weight", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
-              help="Weight of the digit tokens (box coordinates) in the answer loss.")
-@click.option("--action-weight", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
-              help="Weight of the action tokens (pan/tilt/zoom coins, start and end) in the answer loss.")
+              help="dense: the LM layer whose retrieval is supervised  [default: the middle one; a resumed "
+                   "run keeps its own]")
+@click.option("--digit-weight", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Weight of the digit tokens (box coordinates) in the answer loss  [default: 1; a resumed "
+                   "run keeps its own]")
+@click.option("--action-weight", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Weight of the action tokens (pan/tilt/zoom coins, start and end) in the answer loss  "
+                   "[default: 1; a resumed run keeps its own]")
 @click.option("--zoom-weight", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Weight of the zoom tokens alone in the answer loss (the rest of the action keeps "
                    "--action-weight)  [default: --action-weight's; a resumed run keeps its own]")
@@ -329,18 +333,18 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
 @click.option("--dataset-share", type=click.FloatRange(0, 1, min_open=True), default=None,
               help="The share of each batch drawn from --dataset (1: the recorded looks alone)  "
                    "[default: 0.25; a resumed run keeps its own]")
-@click.option("--relook-share", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+@click.option("--relook-share", type=click.FloatRange(0, 1), default=None,
               help="The share of episodes that are a second look: started where a wide first look at the "
                    "target ended, off by an error (what --max-looks looks at); the held-out eval stays "
-                   "first looks. Set per sitting.")
+                   "first looks  [default: 0; a resumed run keeps its own]")
 def train_command(out: str, steps: int | None, minutes: float | None, samples: int | None,
                   sitting_minutes: float | None, precision: str, data_workers: int, device: str, resume: bool,
-                  seed: int, size: str, batch: int, lr: float, aux: str, aux_layer: int | None,
-                  digit_weight: float,
-                  action_weight: float, zoom_weight: float | None, size_weight: float | None,
+                  seed: int, size: str, batch: int, lr: float | None, aux: str, aux_layer: int | None,
+                  digit_weight: float | None,
+                  action_weight: float | None, zoom_weight: float | None, size_weight: float | None,
                   eval_count: int, eval_minutes: float, checkpoint_minutes: float,
                   threads: int, datasets: tuple[str, ...], dataset_share: float | None,
-                  relook_share: float) -> None:
+                  relook_share: float | None) -> None:
     """Train a small EyeVLA (Qwen2.5-VL architecture) from scratch on virtual-camera episodes, and on
     recorded looks (--dataset)."""
     require_build_side("train")

@@ -81,8 +81,12 @@ STAGES = {"full": DEFAULT_STAGES, "final": (Stage(0.0, DEFAULT_STAGES[-1].n_obje
                                                   DEFAULT_STAGES[-1].min_visible),)}
 # What a resumed run keeps from the run it continues, whatever it is given: the data it trains on.
 KEPT_ON_RESUME = ("image_size", "camera_spec", "stages", "size")
-# What it keeps unless this sitting gives it (a run from before these existed: off).
-KEPT_UNLESS_GIVEN = ("size_weight", "zoom_weight")
+# What it keeps unless this sitting gives it: the recipe (a run from before these were kept: NEW_RUN's).
+KEPT_UNLESS_GIVEN = ("lr", "aux_layer", "digit_weight", "action_weight", "relook_share", "size_weight",
+                     "zoom_weight")
+# A new run's values for what this sitting did not give (aux_layer None: the middle layer; zoom_weight
+# None: action_weight's).
+NEW_RUN = {"lr": 1e-3, "digit_weight": 1.0, "action_weight": 1.0, "relook_share": 0.0, "size_weight": 0.0}
 STATE_FILE = "train-state.pt"
 LOG_FILE = "train-log.json"
 PLOT_FILE = "loss.png"
@@ -112,17 +116,17 @@ class TrainConfig:
     seed: int = 0
     size: str = "reference"
     batch: int = 16
-    lr: float = 1e-3
+    lr: float | None = None  # the peak learning rate (kept on resume unless given; a new run: NEW_RUN's)
     warmup_steps: int = 50
     weight_decay: float = 0.01
     aux: str = "dense"
     aux_weight: float = 1.0
     aux_layer: int | None = None  # dense: the supervised LM layer k (None: the middle one)
-    digit_weight: float = 1.0  # the answer loss's weight on digit tokens (the box coordinates)
-    action_weight: float = 1.0  # its weight on the action tokens (start, coins, end); set per sitting
-    # Weights a resumed run keeps unless given (None: its own; a new run: off). size_weight: the answer
-    # box's log-size term (auxiliary.answer_size_loss); zoom_weight: the answer loss's weight on the
-    # zoom tokens alone (None: action_weight's).
+    # The recipe's weights, which a resumed run keeps unless given (None: its own; a new run: NEW_RUN's).
+    digit_weight: float | None = None  # the answer loss's weight on digit tokens (the box coordinates)
+    action_weight: float | None = None  # its weight on the action tokens (start, coins, end)
+    # size_weight: the answer box's log-size term (auxiliary.answer_size_loss, 0: off); zoom_weight: the
+    # answer loss's weight on the zoom tokens alone (None: action_weight's).
     size_weight: float | None = None
     zoom_weight: float | None = None
     eval_count: int = 50
@@ -137,7 +141,7 @@ class TrainConfig:
     stages: str = "full"  # the curriculum: "full" (DEFAULT_STAGES) or "final" (the eval task throughout)
     datasets: tuple[str, ...] = ()  # `eyevla-edge dataset` directories (export.train.recorded)
     dataset_share: float | None = None  # the share of each batch drawn from them (None: 0.25)
-    relook_share: float = 0.0  # the share of second-look episodes (EpisodeSettings.relook_share)
+    relook_share: float | None = None  # the share of second-look episodes (EpisodeSettings.relook_share)
 
     def check(self) -> None:
         if self.steps is None and self.minutes is None and self.samples is None:
@@ -158,7 +162,7 @@ class TrainConfig:
             raise TrainError(f"--aux {self.aux!r} is unknown; use one of {AUX_LOSSES}")
         if self.stages not in STAGES:
             raise TrainError(f"stages {self.stages!r} is unknown; use one of {tuple(STAGES)}")
-        if self.batch < 1 or self.lr <= 0:
+        if self.batch < 1 or (self.lr is not None and self.lr <= 0):
             raise TrainError(f"batch ({self.batch}) must be >= 1 and lr ({self.lr}) > 0")
         if self.size_weight is not None and self.size_weight < 0:
             raise TrainError(f"--size-weight ({self.size_weight}) must be >= 0 (0: off)")
@@ -280,7 +284,7 @@ def save(out: Path, model, tokenizer, preprocessor: Path, state: dict[str, Any] 
 
 
 # ---------------------------------------------------------------------------------- the run
-def _start(cfg: TrainConfig, out: Path, resume: bool):
+def _start(cfg: TrainConfig, out: Path, resume: bool, say: Callable[[str], None]):
     """(model, tokenizer, state or None): a fresh model, or the one in `out` when resuming."""
     import torch
     from transformers import AutoTokenizer, Qwen2_5_VLForConditionalGeneration
@@ -298,9 +302,14 @@ def _start(cfg: TrainConfig, out: Path, resume: bool):
             if name in state.get("config", {}):
                 value = state["config"][name]
                 setattr(cfg, name, tuple(value) if isinstance(value, list) else value)
+        kept = []
         for name in KEPT_UNLESS_GIVEN:  # the run's own, where this sitting gave none
-            if getattr(cfg, name) is None:
-                setattr(cfg, name, state.get("config", {}).get(name))
+            if getattr(cfg, name) is None and state.get("config", {}).get(name) is not None:
+                setattr(cfg, name, state["config"][name])
+                if state["config"][name] != NEW_RUN.get(name):  # what a new run would not do
+                    kept.append(f"{name} {state['config'][name]:g}")
+        if kept:
+            say(f"kept from the run (give the option to change it): {', '.join(kept)}")
         return model, tokenizer, state
     if out.exists() and any(out.iterdir()):
         raise TrainError(f"{out} is not empty; pass --resume to continue that run, or choose a new --out")
@@ -323,8 +332,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     torch.set_num_threads(max(1, cfg.threads))
     precision, precision_why = resolve_precision(cfg.precision, cfg.device)
     datasets = read_datasets(cfg.datasets, cfg.image_size) if not resume else []  # before --out is written
-    model, tokenizer, state = _start(cfg, out, resume)
-    cfg.size_weight = cfg.size_weight or 0.0
+    model, tokenizer, state = _start(cfg, out, resume, say)
+    for name, value in NEW_RUN.items():
+        if getattr(cfg, name) is None:
+            setattr(cfg, name, value)
     cfg.check()
     encoder = SampleEncoder(tokenizer, tuple(cfg.image_size))
     try:
@@ -541,15 +552,17 @@ def cpu_name() -> str:
 def answer_weights(encoder: SampleEncoder, vocab_size: int, cfg: TrainConfig) -> Any:
     """The answer loss's per-token-class weights: the box's digits `cfg.digit_weight`, the action tokens
     `cfg.action_weight`, of them the zoom tokens `cfg.zoom_weight` where given, every other token 1
-    (None when all are 1)."""
+    (None when all are 1; a weight not set counts as NEW_RUN's)."""
     import torch
 
-    zoom = cfg.action_weight if cfg.zoom_weight is None else cfg.zoom_weight
-    if cfg.digit_weight == 1.0 and cfg.action_weight == 1.0 and zoom == 1.0:
+    digit, action = (NEW_RUN[n] if getattr(cfg, n) is None else getattr(cfg, n)
+                     for n in ("digit_weight", "action_weight"))
+    zoom = action if cfg.zoom_weight is None else cfg.zoom_weight
+    if digit == 1.0 and action == 1.0 and zoom == 1.0:
         return None
     weights = torch.ones(vocab_size, device=cfg.device)
-    weights[encoder.encode("0123456789")] = cfg.digit_weight
-    weights[encoder.encode("".join(encoder.vocabulary.all_tokens))] = cfg.action_weight
+    weights[encoder.encode("0123456789")] = digit
+    weights[encoder.encode("".join(encoder.vocabulary.all_tokens))] = action
     weights[encoder.encode("".join(t.token for t in encoder.vocabulary.tokens if t.axis == "zoom"))] = zoom
     return weights
 
@@ -561,7 +574,7 @@ def sitting(cfg: TrainConfig, step: int, samples: int, elapsed_s: float) -> dict
     return {"started_utc": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
             "cpu": cpu_name(), "threads": cfg.threads, "device": cfg.device, "torch": torch.__version__,
             "batch": cfg.batch, "lr": cfg.lr, "minutes": cfg.minutes, "stages": cfg.stages,
-            "relook_share": cfg.relook_share, "digit_weight": cfg.digit_weight,
+            "aux_layer": cfg.aux_layer, "relook_share": cfg.relook_share, "digit_weight": cfg.digit_weight,
             "action_weight": cfg.action_weight, "size_weight": cfg.size_weight,
             "zoom_weight": cfg.zoom_weight, "start_step": step, "start_samples": samples,
             "start_elapsed_s": round(elapsed_s, 1)}

@@ -1,5 +1,6 @@
 """The zoom's own training signals, both off by default: `--size-weight` (a log-size term on the answer
-box head) and `--zoom-weight` (the answer loss's weight on the zoom tokens alone)."""
+box head) and `--zoom-weight` (the answer loss's weight on the zoom tokens alone); and a resumed run
+keeping its recipe (these and the digit, action and second-look settings) unless given."""
 
 from __future__ import annotations
 
@@ -86,25 +87,32 @@ def test_the_zoom_weight_lands_on_exactly_the_zoom_tokens(encoder):
     assert set(follows[actions].tolist()) == {3.0}
 
 
-def test_a_resumed_run_keeps_its_size_and_zoom_weights_unless_given(tmp_path):
+def test_a_resumed_run_keeps_its_recipe_unless_given(tmp_path):
     from export.train import train
 
     out = tmp_path / "ckpt"
     lines: list[str] = []
-    first = train(_config(out, size_weight=0.5, zoom_weight=3.0), say=lines.append)
-    assert first["config"]["size_weight"] == 0.5 and first["config"]["zoom_weight"] == 3.0
+    recipe = dict(size_weight=0.5, zoom_weight=3.0, digit_weight=6.0, action_weight=4.0, relook_share=0.3,
+                  lr=2e-4, aux_layer=1)
+    first = train(_config(out, **recipe), say=lines.append)
+    assert {k: first["config"][k] for k in recipe} == recipe
     assert all(e["answer_size"] > 0 for e in first["train"])
     assert any(line.startswith("step 1/2") and " answer_size " in line for line in lines)
-    kept = train(_config(out, steps=3), resume=True, say=lambda _line: None)
-    assert (kept["config"]["size_weight"], kept["config"]["zoom_weight"]) == (0.5, 3.0)
-    assert (kept["runs"][-1]["size_weight"], kept["runs"][-1]["zoom_weight"]) == (0.5, 3.0)
+    lines.clear()
+    kept = train(_config(out, steps=3), resume=True, say=lines.append)
+    assert {k: kept["config"][k] for k in recipe} == recipe == {k: kept["runs"][-1][k] for k in recipe}
     assert "answer_size" in kept["train"][-1]
-    given = train(_config(out, steps=4, size_weight=0.0, zoom_weight=1.0), resume=True,
-                  say=lambda _line: None)
-    assert (given["runs"][-1]["size_weight"], given["runs"][-1]["zoom_weight"]) == (0.0, 1.0)
+    assert ("kept from the run (give the option to change it): lr 0.0002, aux_layer 1, digit_weight 6, "
+            "action_weight 4, relook_share 0.3, size_weight 0.5, zoom_weight 3") in lines
+    given = train(_config(out, steps=4, size_weight=0.0, zoom_weight=1.0, digit_weight=2.0, relook_share=0.0,
+                          lr=1e-4), resume=True, say=lambda _line: None)
+    assert {k: given["config"][k] for k in recipe} == dict(size_weight=0.0, zoom_weight=1.0, digit_weight=2.0,
+                                                           action_weight=4.0, relook_share=0.0, lr=1e-4,
+                                                           aux_layer=1)
     assert "answer_size" not in given["train"][-1]
     saved = json.loads((out / "train-log.json").read_text())
     assert [r["size_weight"] for r in saved["runs"]] == [0.5, 0.5, 0.0]
+    assert [r["digit_weight"] for r in saved["runs"]] == [6.0, 6.0, 2.0]
 
 
 def test_a_run_without_them_is_as_before_and_the_cli_refuses_a_size_term_without_the_answer_box(tmp_path):
@@ -112,6 +120,8 @@ def test_a_run_without_them_is_as_before_and_the_cli_refuses_a_size_term_without
 
     log = train(_config(tmp_path / "plain", steps=1), say=lambda _line: None)
     assert log["config"]["size_weight"] == 0.0 and log["config"]["zoom_weight"] is None
+    assert (log["config"]["digit_weight"], log["config"]["action_weight"], log["config"]["relook_share"],
+            log["config"]["lr"]) == (1.0, 1.0, 0.0, 1e-3)
     assert "answer_size" not in log["train"][-1]
     cli = __import__("export.cli", fromlist=["main"]).main
     bad = CliRunner().invoke(cli, ["train", "--out", str(tmp_path / "n"), "--steps", "1", "--aux", "pointer",
