@@ -34,6 +34,7 @@ class BusyWait:
     """`_wait_while_moving` for a `GrblMount` (uses the session's `_read_status`, `_pose_from`)."""
 
     busy_wait_s: float = 300.0  # the longest wait for a move already running (GrblMount option)
+    _homing_wait_started: float | None = None  # when `_homing_wait_s` began waiting (monotonic s)
 
     def _wait_while_moving(self, when: str) -> float:
         """Block while the board is in Run/Jog; return the seconds waited (0 when it was not moving).
@@ -86,8 +87,6 @@ class BusyWait:
                     started, left, cycle.get("basis", "?"), float(cycle.get("bound_s", 0)))  # fmt: skip
         self._homing_wait_started = time.monotonic()
         return left
-
-    _homing_wait_started: float | None = None
 
     def _end_of_foreign_cycle(self) -> bool:
         """After `_homing_wait_s`: the board spoke again. Read the cycle's end (its `ok`, or the alarm
