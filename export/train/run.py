@@ -143,6 +143,11 @@ class TrainConfig:
     dataset_share: float | None = None  # the share of each batch drawn from them (None: 0.25)
     relook_share: float | None = None  # the share of second-look episodes (EpisodeSettings.relook_share)
 
+    def recipe(self, name: str) -> Any:
+        """The recipe value `name` (a KEPT_UNLESS_GIVEN field): the one given or kept, else NEW_RUN's."""
+        value = getattr(self, name)
+        return NEW_RUN.get(name) if value is None else value
+
     def check(self) -> None:
         if self.steps is None and self.minutes is None and self.samples is None:
             raise TrainError("give --samples N, --steps N or --minutes M (or several: whichever ends first)")
@@ -333,9 +338,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     precision, precision_why = resolve_precision(cfg.precision, cfg.device)
     datasets = read_datasets(cfg.datasets, cfg.image_size) if not resume else []  # before --out is written
     model, tokenizer, state = _start(cfg, out, resume, say)
-    for name, value in NEW_RUN.items():
-        if getattr(cfg, name) is None:
-            setattr(cfg, name, value)
+    for name in NEW_RUN:  # what neither this sitting nor the run gave: a new run's
+        setattr(cfg, name, cfg.recipe(name))
     cfg.check()
     encoder = SampleEncoder(tokenizer, tuple(cfg.image_size))
     try:
@@ -552,11 +556,10 @@ def cpu_name() -> str:
 def answer_weights(encoder: SampleEncoder, vocab_size: int, cfg: TrainConfig) -> Any:
     """The answer loss's per-token-class weights: the box's digits `cfg.digit_weight`, the action tokens
     `cfg.action_weight`, of them the zoom tokens `cfg.zoom_weight` where given, every other token 1
-    (None when all are 1; a weight not set counts as NEW_RUN's)."""
+    (None when all are 1; a weight not set counts as NEW_RUN's, as TrainConfig.recipe says)."""
     import torch
 
-    digit, action = (NEW_RUN[n] if getattr(cfg, n) is None else getattr(cfg, n)
-                     for n in ("digit_weight", "action_weight"))
+    digit, action = cfg.recipe("digit_weight"), cfg.recipe("action_weight")
     zoom = action if cfg.zoom_weight is None else cfg.zoom_weight
     if digit == 1.0 and action == 1.0 and zoom == 1.0:
         return None
