@@ -285,8 +285,10 @@ def standin(out: str, size: str, layers: int | None, seed: int) -> None:
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
               help="auto: bf16 autocast where the CPU has avx512_bf16 or amx_bf16 (read at run time), fp32 "
                    "elsewhere; the weights, optimizer and losses stay fp32.")
-@click.option("--data-workers", type=click.IntRange(0, 1), default=1, show_default=True,
-              help="1: the samples are rendered ahead in a worker process (the second core); 0: inline.")
+@click.option("--data-workers", type=click.IntRange(0), default=1, show_default=True,
+              help="N: the samples are rendered ahead in N worker processes (1 on a 2-core machine: the "
+                   "second core; more where more cores are idle, e.g. beside a GPU); 0: inline. Any N "
+                   "draws the same samples in the same order.")
 @click.option("--device", default="cpu", show_default=True, help="cpu or cuda (cuda:N).")
 @click.option("--resume", is_flag=True, help="Continue the run in --out (optimizer, step, data position).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Weights and training episodes.")

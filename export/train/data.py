@@ -262,11 +262,18 @@ class SampleStream:
         settings = self.curriculum.settings_at(progress)
         out = []
         while len(out) < size:
-            episode = _episode_or_none(self.seed, self.position, settings)
+            sample = sample_at(self.encoder, self.seed, self.position, settings)
             self.position += 1
-            if episode is not None:
-                out.append(self.encoder.sample(episode))
+            if sample is not None:
+                out.append(sample)
         return out
+
+
+def sample_at(encoder: SampleEncoder, seed: int, position: int, settings: EpisodeSettings) -> Sample | None:
+    """The training sample at data `position` of run `seed` under `settings`, or None where that episode
+    is skipped (its scene has no completable target): what every stream, inline or made ahead, draws."""
+    episode = _episode_or_none(seed, position, settings)
+    return None if episode is None else encoder.sample(episode)
 
 
 def eval_samples(encoder: SampleEncoder, settings: EpisodeSettings, count: int,

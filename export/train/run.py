@@ -137,7 +137,7 @@ class TrainConfig:
     camera_spec: str = DEFAULT_CAMERA_SPEC
     threads: int = 1  # 2 threads on a shared 2-core machine were 100x slower per op than 1
     precision: str = "auto"  # export.train.precision: bf16 autocast where the CPU has it natively
-    data_workers: int = 1  # 1: the samples are made ahead in a worker process (export.train.prefetch)
+    data_workers: int = 1  # N >= 1: the samples are made ahead in N worker processes (export.train.prefetch)
     stages: str = "full"  # the curriculum: "full" (DEFAULT_STAGES) or "final" (the eval task throughout)
     datasets: tuple[str, ...] = ()  # `eyevla-edge dataset` directories (export.train.recorded)
     dataset_share: float | None = None  # the share of each batch drawn from them (None: 0.25)
@@ -159,8 +159,8 @@ class TrainConfig:
             raise TrainError(f"--sitting-minutes ({self.sitting_minutes}) must be > 0")
         if self.precision not in PRECISIONS:
             raise TrainError(f"--precision {self.precision!r} is unknown; use one of {PRECISIONS}")
-        if self.data_workers not in (0, 1):
-            raise TrainError(f"--data-workers {self.data_workers}: use 1 (a worker process) or 0 (inline)")
+        if self.data_workers < 0:
+            raise TrainError(f"--data-workers {self.data_workers}: use N >= 1 worker processes or 0 (inline)")
         if self.size not in SIZES:
             raise TrainError(f"--size {self.size!r} is unknown; use one of {SIZES}")
         if self.aux not in AUX_LOSSES:
@@ -395,8 +395,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     log["runs"].append({**sitting(cfg, step, position, elapsed_before), "precision": precision,
                         "data_workers": cfg.data_workers,
                         **({"schedule": schedule.to_dict()} if schedule else {})})
-    stream = (PrefetchedStream(encoder, curriculum, seed=cfg.seed, position=position) if cfg.data_workers
-              else SampleStream(encoder, curriculum, seed=cfg.seed, position=position))
+    stream = (PrefetchedStream(encoder, curriculum, cfg.seed, position, workers=cfg.data_workers)
+              if cfg.data_workers else SampleStream(encoder, curriculum, seed=cfg.seed, position=position))
     recorded = (RecordedStream(encoder, datasets, seed=cfg.seed,
                                position=int((state or {}).get("dataset_position", 0))) if datasets else None)
     if recorded is not None:
@@ -409,7 +409,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     say(f"training {cfg.size} ({n_params / 1e6:.2f}M parameters) on {cfg.device}, batch {cfg.batch}, "
         f"aux {cfg.aux}, from step {step} -> {out}")
     say(f"{precision} ({precision_why}), {cfg.threads} thread(s), samples made "
-        + ("in a worker process" if cfg.data_workers else "inline")
+        + {0: "inline", 1: "in a worker process"}.get(cfg.data_workers, f"in {cfg.data_workers} workers")
         + (f"; schedule: samples {schedule.start_samples}..{schedule.end}" if schedule else ""))
     if recorded is not None:
         say(mix_line(datasets, cfg.dataset_share, cfg.aux in ATTENTION_WEIGHT))

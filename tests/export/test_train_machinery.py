@@ -22,14 +22,15 @@ def _same(a, b) -> None:
         np.testing.assert_array_equal(x.pixel_values, y.pixel_values)
 
 
-def test_prefetched_samples_are_the_inline_streams_across_a_stage_change(encoder, curriculum):
+@pytest.mark.parametrize("workers", [1, 3])
+def test_prefetched_samples_are_the_inline_streams_across_a_stage_change(encoder, curriculum, workers):
     from export.train.data import SampleStream
     from export.train.prefetch import PrefetchedStream
 
     late = next(s.start for s in curriculum.stages if s.start > 0)  # the second stage's start
-    plan = [(2, 0.0), (3, 0.0), (2, late), (1, late), (2, 0.0)]  # on to stage 2, and back
+    plan = [(2, 0.0), (3, 0.0), (2, late), (1, late), (4, late), (2, 0.0)]  # on to stage 2, and back
     inline = SampleStream(encoder, curriculum, seed=5, position=7)
-    with PrefetchedStream(encoder, curriculum, seed=5, position=7, depth=4) as ahead:
+    with PrefetchedStream(encoder, curriculum, seed=5, position=7, depth=4, workers=workers) as ahead:
         time.sleep(1.0)  # let the worker fill its queue with first-stage samples
         for size, progress in plan:
             _same(ahead.batch(size, progress), inline.batch(size, progress))
@@ -37,20 +38,41 @@ def test_prefetched_samples_are_the_inline_streams_across_a_stage_change(encoder
     assert {s.episode.settings.n_objects for s in inline.batch(2, late)} != {1}  # the stages differ
 
 
-def test_a_dead_data_worker_is_an_error_not_a_hang(encoder, curriculum):
+def test_several_workers_hand_over_skipped_episodes_in_their_turn(encoder):
+    import dataclasses
+
+    from export.train.data import Curriculum, SampleStream, default_settings, sample_at
+    from export.train.prefetch import PrefetchedStream
+
+    # Zoomed-in starts: some one-object scenes have no completable target, so positions are skipped.
+    base = dataclasses.replace(default_settings(), start_pan=(-30.0, 30.0), start_tilt=(-20.0, 20.0),
+                               start_zoom=(200.0, 400.0))
+    curriculum = Curriculum(base)
+    skipped = [i for i in range(12, 30) if sample_at(encoder, 5, i, curriculum.settings_at(0.0)) is None]
+    assert len(skipped) >= 3  # the case this test is for
+    inline = SampleStream(encoder, curriculum, seed=5, position=12)
+    with PrefetchedStream(encoder, curriculum, seed=5, position=12, depth=6, workers=3) as ahead:
+        for size in (1, 4, 2, 3):
+            _same(ahead.batch(size, 0.0), inline.batch(size, 0.0))
+            assert ahead.position == inline.position
+    assert [i for i in skipped if i < inline.position]  # the batches went past skipped positions
+
+
+@pytest.mark.parametrize(("workers", "killed"), [(1, 0), (2, 1)])
+def test_a_dead_data_worker_is_an_error_not_a_hang(encoder, curriculum, workers, killed):
     from export.train.prefetch import DataWorkerError, PrefetchedStream
 
-    stream = PrefetchedStream(encoder, curriculum, seed=0, position=3, depth=2)
+    stream = PrefetchedStream(encoder, curriculum, seed=0, position=3, depth=2, workers=workers)
     try:
         stream.batch(1, 0.0)
-        stream._process.kill()
-        stream._process.join(10)
-        with pytest.raises(DataWorkerError, match=r"died .* at sample 4"):
+        stream._processes[killed].kill()
+        stream._processes[killed].join(10)
+        with pytest.raises(DataWorkerError, match=rf"worker {killed} died .* at sample \d+"):
             for _ in range(10):  # what it had queued comes first
                 stream.batch(1, 0.0)
     finally:
         stream.close()
-    assert not stream._process.is_alive()
+    assert not any(p.is_alive() for p in stream._processes)
 
 
 _ORPHAN = """
@@ -62,7 +84,7 @@ if __name__ == "__main__":
     encoder = SampleEncoder(build_tokenizer(), (224, 168))
     stream = PrefetchedStream(encoder, Curriculum(default_settings()), depth=2)
     stream.batch(1, 0.0)
-    print(stream._process.pid, flush=True)
+    print(stream._processes[0].pid, flush=True)
     os.kill(os.getpid(), signal.SIGKILL)  # the training process killed: its worker must not live on
 """
 
