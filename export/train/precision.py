@@ -47,3 +47,10 @@ def autocast(precision: str, device: str):
     import torch
 
     return torch.autocast("cuda" if device.startswith("cuda") else "cpu", dtype=torch.bfloat16)
+
+
+def cpu_name(cpuinfo: str = "/proc/cpuinfo") -> str:
+    """The CPU's model and which of AVX2 / AVX-512 / VNNI / bf16 it has, as a sitting's log records it."""
+    isa = detect(cpuinfo)
+    extras = [f for f in ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16") if f in isa.flags]
+    return f"{isa.model} ({', '.join(extras) or 'no AVX2'})"

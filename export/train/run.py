@@ -27,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
-import platform
 import shutil
 import signal
 import time
@@ -63,7 +62,7 @@ from export.train.data import (
     eval_samples,
 )
 from export.train.heldout import evaluate
-from export.train.precision import PRECISIONS, autocast, resolve_precision
+from export.train.precision import PRECISIONS, autocast, cpu_name, resolve_precision
 from export.train.prefetch import PrefetchedStream
 from export.train.recorded import (
     DatasetError,
@@ -534,23 +533,6 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
         + (f", {recorded.position} recorded" if recorded is not None else "")
         + f"); log {out / LOG_FILE}, curve {out / PLOT_FILE}")
     return log
-
-
-def cpu_name() -> str:
-    """The CPU's model name (Linux: /proc/cpuinfo) and whether it has AVX-512 / AMX / bf16 arithmetic."""
-    name, flags = platform.processor() or platform.machine(), set()
-    try:
-        info = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").splitlines()
-    except OSError:
-        info = []
-    for line in info:
-        key, _, value = line.partition(":")
-        if key.strip() == "model name" and name in ("", platform.machine(), platform.processor()):
-            name = value.strip()
-        elif key.strip() == "flags" and not flags:
-            flags = set(value.split())
-    extras = [f for f in ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16") if f in flags]
-    return f"{name} ({', '.join(extras) or 'no AVX2'})"
 
 
 def answer_weights(encoder: SampleEncoder, vocab_size: int, cfg: TrainConfig) -> Any:

@@ -152,3 +152,13 @@ def test_auto_precision_is_read_off_the_cpus_flags(flags, device, want):
         resolve_precision("fp16", device, flags)
 
 
+def test_a_sittings_cpu_line_names_the_model_and_the_flags_that_matter(tmp_path):
+    from export.train.precision import cpu_name
+
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nmodel name\t: Test EPYC 9B14\nflags\t\t: fpu sse2 avx2 avx512f "
+                    "avx512_bf16 fma\n")
+    assert cpu_name(str(info)) == "Test EPYC 9B14 (avx2, avx512f, avx512_bf16)"
+    info.write_text("model name\t: Old Xeon\nflags\t\t: fpu sse2 sse4_2\n")
+    assert cpu_name(str(info)) == "Old Xeon (no AVX2)"
+
