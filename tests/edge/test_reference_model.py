@@ -21,16 +21,16 @@ from edge.inference.runtime import Runtime
 ROOT = Path(__file__).resolve().parents[2]
 CHECKPOINT = ROOT / "export" / "reference_checkpoint"
 # On these 20 episodes (deterministic for a given bundle; looks start wide, zoom 0) the shipped bundle
-# (run W's last step, int8, on an AMD EPYC with AVX-512 VNNI) measured IoU > 0.5 on 90%, mean IoU
-# 0.712, tilt MAE 0.27° and CR@1 90%; with up to 3 looks CR@3 100%; docs/reference-model.md has the
-# 200-episode table (84.5%, 1.12°, CR@1 83.5%, CR@3 94.0%). The bundle before (U, int8) measured
-# 90% / 0.692 / 0.37° / 90% / 100% here, and an early checkpoint that did not ground yet (run D,
+# (run Y's last step, nbits8, on an AMD EPYC with AVX-512 VNNI) measured IoU > 0.5 on 90%, mean IoU
+# 0.721, tilt MAE 0.24° and CR@1 95%; with up to 3 looks CR@3 100%; docs/reference-model.md has the
+# 200-episode table (86.5%, 1.04°, CR@1 85.5%, CR@3 94.0%). The bundle before (W, int8) measured
+# 90% / 0.712 / 0.27° / 90% / 100% here, and an early checkpoint that did not ground yet (run D,
 # step ~900) 0% IoU > 0.5 with mean IoU 0.015 on the first 10. The bounds sit two episodes under today's
-# (another CPU's kernels may sum in another order and move a near-tie), mean IoU 0.64 (10% under), tilt
+# (another CPU's kernels may sum in another order and move a near-tie), mean IoU 0.65 (10% under), tilt
 # 1.3° (one far miss moves it by ~1°).
 FLOOR_IOU_HIT = 0.80
-FLOOR_IOU_MEAN = 0.64
-FLOOR_CR_FIRST = 0.80
+FLOOR_IOU_MEAN = 0.65
+FLOOR_CR_FIRST = 0.85
 FLOOR_CR_RELOOK = 0.90
 CEILING_TILT_MAE = 1.3
 
